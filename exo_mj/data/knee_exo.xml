@@ -1,0 +1,1 @@
+../../models/knee_exo.xml

@@ -1,0 +1,294 @@
+"""Load and validate the knee-exoskeleton MJCF into a compiled model plus parameter records.
+
+Every name the code touches is looked up here, once; a missing name fails with a message that
+lists what the model does have.  The plant's constants (mechanics in MJCF elements, hydraulics
+in ``<custom><numeric>``) live in the model file; payload and interface-stiffness edits go
+through :class:`mujoco.MjSpec`, exactly as editing the XML by hand would.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from .hydraulics import HydraulicPlugin, PluginIds
+from .params import HYD_NUMERIC_FIELDS, HydraulicParams, ParameterError
+
+DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "data" / "knee_exo.xml"
+
+BODY_NAMES = ("thigh", "shank", "payload", "human_limb")
+SITE_NAMES = ("cyl_base", "cyl_rod")
+SENSOR_NAMES = ("knee_q", "knee_qdot", "human_q", "hmi_deflection", "cylinder_torque")
+_ALLOWED_INTEGRATORS = (mujoco.mjtIntegrator.mjINT_EULER, mujoco.mjtIntegrator.mjINT_IMPLICITFAST)
+
+
+class ModelError(ValueError):
+    """The MJCF is missing, malformed or incomplete for this simulator."""
+
+
+@dataclass(frozen=True)
+class MechanicalSummary:
+    """Effective SI mechanics of the compiled knee (what is actually simulated)."""
+
+    J_kgm2: float  #: inertia about the knee incl. armature and payload, at q = 0 [kg·m²]
+    gravity_nm: float  #: m·g·l_c of shank + payload [N·m]
+    damping_nms: float  #: viscous joint damping B [N·m·s/rad]
+    coulomb_nm: float  #: Coulomb amplitude A [N·m]
+    interface_stiffness_nm_rad: float  #: K of the HMI tendon [N·m/rad]
+    payload_kg: float  #: payload body mass [kg]
+
+
+@dataclass(frozen=True)
+class KneeExoModel:
+    """A compiled, validated knee-exoskeleton model and everything looked up from it."""
+
+    model: mujoco.MjModel
+    hyd: HydraulicParams
+    mech: MechanicalSummary
+    plugin_ids: PluginIds
+    path: Path
+    sha256: str
+    knee_qpos: int
+    knee_dof: int
+    human_qpos: int
+    human_dof: int
+    hmi_tendon: int
+    key_home: int
+    body_ids: tuple[int, ...]
+    site_ids: tuple[int, ...]
+    sensor_adr: dict[str, int]
+    edits: dict[str, Any]
+
+    @property
+    def dt_s(self) -> float:
+        return float(self.model.opt.timestep)
+
+    def plugin(self, data: mujoco.MjData) -> HydraulicPlugin:
+        """The hydraulic actuator plugin bound to ``data`` (a context manager)."""
+        return HydraulicPlugin(self.model, data, self.hyd, self.plugin_ids)
+
+    def plant_dict(self) -> dict[str, Any]:
+        """The ``"plant"`` block of result.json: effective SI parameters actually simulated."""
+        out: dict[str, Any] = {
+            "J_kgm2": self.mech.J_kgm2,
+            "gravity_nm": self.mech.gravity_nm,
+            "damping_nms": self.mech.damping_nms,
+            "coulomb_nm": self.mech.coulomb_nm,
+            "interface_stiffness": {"value": self.mech.interface_stiffness_nm_rad, "unit": "N*m/rad"},
+            "payload_kg": self.mech.payload_kg,
+            "timestep_s": self.dt_s,
+        }
+        out.update(self.hyd.as_numeric_dict())
+        return out
+
+
+def _names(model: mujoco.MjModel, objtype: mujoco.mjtObj, count: int) -> list[str]:
+    return [mujoco.mj_id2name(model, objtype, i) or f"<unnamed {i}>" for i in range(count)]
+
+
+def _lookup(model: mujoco.MjModel, objtype: mujoco.mjtObj, name: str, count: int, what: str) -> int:
+    idx = mujoco.mj_name2id(model, objtype, name)
+    if idx < 0:
+        raise ModelError(f"model has no {what} named {name!r}; {what}s present: {_names(model, objtype, count)}")
+    return idx
+
+
+def _numeric(model: mujoco.MjModel, name: str) -> float:
+    idx = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_NUMERIC, name)
+    if idx < 0:
+        raise ModelError(
+            f"model lacks <numeric name={name!r}>; every one of {sorted(HYD_NUMERIC_FIELDS)} is required"
+        )
+    data = model.numeric(idx).data
+    if data.shape != (1,):
+        raise ModelError(f"<numeric name={name!r}> must hold exactly one value, has {data.size}")
+    return float(data[0])
+
+
+def hydraulics_from_model(model: mujoco.MjModel) -> HydraulicParams:
+    """Read and range-check every ``hyd_*``/``knee_*`` numeric of the model."""
+    values = {field: _numeric(model, key) for key, field in HYD_NUMERIC_FIELDS.items()}
+    try:
+        return HydraulicParams(**values)
+    except ParameterError as exc:
+        # Name the MJCF element, not only the Python field.
+        inv = {v: k for k, v in HYD_NUMERIC_FIELDS.items()}
+        msg = str(exc)
+        for field, key in inv.items():
+            msg = msg.replace(f"HydraulicParams.{field}", f"<numeric {key}>")
+        raise ModelError(msg) from None
+
+
+def _compile(spec: mujoco.MjSpec, source: str) -> mujoco.MjModel:
+    if HydraulicPlugin._active is not None:
+        raise ModelError("cannot compile a model while a HydraulicPlugin is installed (callbacks are global)")
+    try:
+        return spec.compile()
+    except Exception as exc:  # mujoco raises ValueError with the compiler's message
+        raise ModelError(f"MJCF {source} does not compile: {exc}") from None
+
+
+def load_spec(path: str | Path | None = None) -> tuple[mujoco.MjSpec, Path, str]:
+    """Parse an MJCF file into an editable spec; returns (spec, resolved path, sha256)."""
+    p = Path(path) if path is not None else DEFAULT_MODEL_PATH
+    if not p.is_file():
+        raise ModelError(f"model file not found: {p}")
+    raw = p.read_bytes()
+    try:
+        spec = mujoco.MjSpec.from_file(str(p))
+    except Exception as exc:
+        raise ModelError(f"MJCF {p} is malformed: {exc}") from None
+    return spec, p.resolve(), hashlib.sha256(raw).hexdigest()
+
+
+def load_model(
+    path: str | Path | None = None,
+    *,
+    payload_kg: float | None = None,
+    interface_stiffness_nm_rad: float | None = None,
+    hyd_overrides: dict[str, float] | None = None,
+) -> KneeExoModel:
+    """Load, optionally edit, compile and validate the knee-exoskeleton MJCF.
+
+    Args:
+        path: MJCF file; ``None`` = the embedded default model.
+        payload_kg: if given, the mass of body ``payload`` (kg, ≥ 0), set through MjSpec —
+            identical to editing ``<body name="payload"><inertial mass=…>`` in the file.
+        interface_stiffness_nm_rad: if given, the stiffness of tendon ``hmi`` (0 detaches the human).
+        hyd_overrides: ``{numeric name: value}`` replacing ``<numeric>`` data (e.g. for sweeps).
+    """
+    spec, p, sha = load_spec(path)
+    edits: dict[str, Any] = {}
+    if payload_kg is not None:
+        if not (isinstance(payload_kg, (int, float)) and math.isfinite(payload_kg) and payload_kg >= 0.0):
+            raise ParameterError(f"payload_kg = {payload_kg!r} is invalid; it must be a finite mass >= 0 kg")
+        body = spec.body("payload")
+        if body is None:
+            raise ModelError(f"model {p} has no body named 'payload' to carry the payload")
+        body.mass = float(payload_kg)
+        edits["payload_kg"] = float(payload_kg)
+    if interface_stiffness_nm_rad is not None:
+        k = float(interface_stiffness_nm_rad)
+        if not (math.isfinite(k) and k >= 0.0):
+            raise ParameterError(f"interface_stiffness_nm_rad = {k!r} must be finite and >= 0")
+        tendon = spec.tendon("hmi")
+        if tendon is None:
+            raise ModelError(f"model {p} has no tendon named 'hmi'")
+        stiff = np.array(tendon.stiffness, dtype=float)
+        stiff[0] = k
+        tendon.stiffness = stiff
+        edits["interface_stiffness_nm_rad"] = k
+    for name, value in (hyd_overrides or {}).items():
+        if name not in HYD_NUMERIC_FIELDS:
+            raise ParameterError(f"unknown hydraulic parameter {name!r}; valid names: {sorted(HYD_NUMERIC_FIELDS)}")
+        num = spec.numeric(name)
+        if num is None:
+            raise ModelError(f"model {p} lacks <numeric name={name!r}>")
+        num.data = [float(value)]
+        edits[name] = float(value)
+    model = _compile(spec, str(p))
+    return validate(model, p, sha, edits)
+
+
+def validate(model: mujoco.MjModel, path: Path, sha: str, edits: dict[str, Any]) -> KneeExoModel:
+    """Check that a compiled model has everything the simulator needs; build the records."""
+    obj = mujoco.mjtObj
+    body_ids = tuple(_lookup(model, obj.mjOBJ_BODY, b, model.nbody, "body") for b in BODY_NAMES)
+    site_ids = tuple(_lookup(model, obj.mjOBJ_SITE, s, model.nsite, "site") for s in SITE_NAMES)
+    knee = _lookup(model, obj.mjOBJ_JOINT, "knee", model.njnt, "joint")
+    human = _lookup(model, obj.mjOBJ_JOINT, "human_knee", model.njnt, "joint")
+    hmi = _lookup(model, obj.mjOBJ_TENDON, "hmi", model.ntendon, "tendon")
+    cyl = _lookup(model, obj.mjOBJ_ACTUATOR, "cylinder", model.nu, "actuator")
+    fric = _lookup(model, obj.mjOBJ_ACTUATOR, "knee_friction", model.nu, "actuator")
+    sensor_adr = {
+        s: int(model.sensor_adr[_lookup(model, obj.mjOBJ_SENSOR, s, model.nsensor, "sensor")]) for s in SENSOR_NAMES
+    }
+    key = _lookup(model, obj.mjOBJ_KEY, "home", model.nkey, "keyframe")
+
+    for j, name in ((knee, "knee"), (human, "human_knee")):
+        if model.jnt_type[j] != mujoco.mjtJoint.mjJNT_HINGE:
+            raise ModelError(f"joint {name!r} must be a hinge")
+    if model.actuator_dyntype[cyl] != mujoco.mjtDyn.mjDYN_USER or model.actuator_actnum[cyl] != 3:
+        raise ModelError("actuator 'cylinder' must have dyntype=\"user\" actdim=\"3\" (act = [P1, P2, x_v])")
+    for a, name in ((cyl, "cylinder"), (fric, "knee_friction")):
+        if model.actuator_biastype[a] != mujoco.mjtBias.mjBIAS_USER:
+            raise ModelError(f"actuator {name!r} must have biastype=\"user\"")
+        if model.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT or model.actuator_trnid[a, 0] != knee:
+            raise ModelError(f"actuator {name!r} must act on joint 'knee'")
+        if model.actuator_gear[a, 0] != 1.0:
+            raise ModelError(f"actuator {name!r} must have gear 1 (the plugin returns knee torque in N*m)")
+    if model.opt.integrator not in _ALLOWED_INTEGRATORS:
+        raise ModelError(
+            "option integrator must be Euler or implicitfast: the hydraulic plugin's act_dot relies on "
+            f"MuJoCo's one-step activation update (got {mujoco.mjtIntegrator(model.opt.integrator).name})"
+        )
+
+    hyd = hydraulics_from_model(model)
+    lo, hi = (float(x) for x in model.jnt_range[knee])
+    if not model.jnt_limited[knee]:
+        raise ModelError("joint 'knee' must be limited (end stops) so chamber volumes stay positive")
+    vlo, vhi = hyd.q_limits_for_positive_volume_rad()
+    if lo < vlo or hi > vhi:
+        raise ModelError(
+            f"knee range [{lo:g}, {hi:g}] rad leaves a chamber with < 5 % of its volume; "
+            f"with these hyd_* values the range must lie within [{vlo:.3g}, {vhi:.3g}] rad"
+        )
+    cr = model.actuator_ctrlrange[cyl]
+    if model.actuator_ctrllimited[cyl] and (cr[0] > -hyd.valve_limit or cr[1] < hyd.valve_limit):
+        raise ModelError(
+            f"actuator 'cylinder' ctrlrange {cr.tolist()} is narrower than hyd_valve_limit = {hyd.valve_limit:g}"
+        )
+
+    plugin_ids = PluginIds(
+        cylinder=cyl,
+        friction=fric,
+        act_adr=int(model.actuator_actadr[cyl]),
+        qpos_adr=int(model.jnt_qposadr[knee]),
+        dof_adr=int(model.jnt_dofadr[knee]),
+    )
+    mech = _mechanics(model, knee, hmi, body_ids, hyd)
+    return KneeExoModel(
+        model=model,
+        hyd=hyd,
+        mech=mech,
+        plugin_ids=plugin_ids,
+        path=path,
+        sha256=sha,
+        knee_qpos=int(model.jnt_qposadr[knee]),
+        knee_dof=int(model.jnt_dofadr[knee]),
+        human_qpos=int(model.jnt_qposadr[human]),
+        human_dof=int(model.jnt_dofadr[human]),
+        hmi_tendon=hmi,
+        key_home=key,
+        body_ids=body_ids,
+        site_ids=site_ids,
+        sensor_adr=sensor_adr,
+        edits=edits,
+    )
+
+
+def _mechanics(model, knee: int, hmi: int, body_ids, hyd: HydraulicParams) -> MechanicalSummary:
+    data = mujoco.MjData(model)
+    mujoco.mj_forward(model, data)  # q = 0; no callbacks installed, actuator forces are 0
+    dof = int(model.jnt_dofadr[knee])
+    full = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, data, full)
+    shank = body_ids[1]
+    anchor = data.xanchor[knee]
+    com = data.subtree_com[shank]
+    lever = math.hypot(com[0] - anchor[0], com[2] - anchor[2])
+    g = float(np.linalg.norm(model.opt.gravity))
+    return MechanicalSummary(
+        J_kgm2=float(full[dof, dof]),
+        gravity_nm=float(model.body_subtreemass[shank] * g * lever),
+        damping_nms=float(np.ravel(model.dof_damping)[dof]),
+        coulomb_nm=hyd.coulomb_nm,
+        interface_stiffness_nm_rad=float(np.ravel(model.tendon_stiffness)[hmi]),
+        payload_kg=float(model.body_mass[body_ids[2]]),
+    )

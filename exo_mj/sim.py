@@ -1,0 +1,219 @@
+"""The loop that joins plant, sensors, controller and recorder (STYLE §1).
+
+Every sample period ts (10 ms by default) the loop prescribes the human limb, samples the
+sensors, calls the controller, holds its valve command (zero-order hold) and advances MuJoCo
+``ts/dt`` physics steps with the hydraulic plugin installed.  Ground truth is recorded at the
+sampling instants.  A diverging plant (non-finite state or a pressure above
+``hyd_max_pressure_pa``) and Ctrl-C both end the run early with a partial trajectory and a
+status, never with lost data.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Callable, Protocol
+
+import mujoco
+import numpy as np
+
+from .hydraulics import cylinder_torque_nm, null_pressures
+from .measurement import Measurement
+from .model import KneeExoModel
+from .params import ParameterError, SensorParams
+from .sensors import SensorSuite
+from .trajectory import CORE_COLUMNS, Trajectory, TrajectoryBuffer
+
+
+class Controller(Protocol):
+    """What the loop needs from a controller (see exo_mj.control for the full protocol)."""
+
+    diagnostic_names: tuple[str, ...]
+
+    def reset(self, meas: Measurement) -> None: ...
+
+    def update(self, meas: Measurement) -> float: ...
+
+    def diagnostics(self) -> dict[str, float]: ...
+
+
+class HumanMotion(Protocol):
+    def __call__(self, t_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]: ...
+
+
+class SimulationDiverged(RuntimeError):
+    """The plant state became non-finite or non-physical."""
+
+
+@dataclass
+class SimResult:
+    """A finished (or partial) run."""
+
+    trajectory: Trajectory
+    status: str  #: "completed", "interrupted" or "failed"
+    message: str
+    wall_time_s: float
+    physics_steps: int
+
+
+EXTRA_COLUMNS = ("qdot_ref_rad_s", "xv", "tau_cyl_nm")
+MEAS_COLUMNS = ("meas_q_rad", "meas_qdot_rad_s", "meas_f_hm_nm", "meas_p1_pa", "meas_p2_pa")
+
+
+def substeps_per_sample(km: KneeExoModel, sample_time_s: float) -> int:
+    """ts/dt, which must be a whole number of physics steps."""
+    ratio = sample_time_s / km.dt_s
+    n = int(round(ratio))
+    if n < 1 or abs(ratio - n) > 1e-9 * max(1.0, ratio):
+        raise ParameterError(
+            f"sample time {sample_time_s:g} s is not a whole multiple of the physics step {km.dt_s:g} s"
+        )
+    return n
+
+
+def initial_state(km: KneeExoModel, data: mujoco.MjData, q0_rad: float, qh0_rad: float) -> None:
+    """Reset to keyframe 'home', place knee and human, and set the static holding pressures."""
+    m = km.model
+    mujoco.mj_resetDataKeyframe(m, data, km.key_home)
+    data.qpos[km.knee_qpos] = q0_rad
+    data.qpos[km.human_qpos] = qh0_rad
+    data.qvel[:] = 0.0
+    # Holding torque: gravity minus the human spring at rest.
+    tau_hold = km.mech.gravity_nm * math.sin(q0_rad) - km.mech.interface_stiffness_nm_rad * (qh0_rad - q0_rad)
+    p1, p2 = null_pressures(tau_hold, km.hyd)
+    a = km.plugin_ids.act_adr
+    data.act[a : a + 3] = (p1, p2, 0.0)
+    data.ctrl[:] = 0.0
+    mujoco.mj_forward(m, data)
+
+
+def simulate(
+    km: KneeExoModel,
+    controller: Controller,
+    human: HumanMotion,
+    *,
+    duration_s: float,
+    sensors: SensorParams = SensorParams(),
+    seed: int = 0,
+    q0_rad: float | None = None,
+    record_poses: bool = True,
+    progress: Callable[[float], None] | None = None,
+) -> SimResult:
+    """Run one closed-loop simulation.
+
+    Args:
+        km: validated model.
+        controller: called every ``sensors.sample_time_s`` with a Measurement.
+        human: intent q_h(t); the human limb follows it exactly at the sampling instants
+            and at constant velocity in between.
+        duration_s: simulated time [s], > 0.
+        sensors: sampling, quantisation and noise.
+        seed: seeds the sensor noise (the only randomness of the loop).
+        q0_rad: initial knee angle; default q_h(0).
+        record_poses: also record body/site poses for the 3D view.
+        progress: called with the fraction done, about 100 times per run.
+    """
+    if not (isinstance(duration_s, (int, float)) and math.isfinite(duration_s) and duration_s > 0):
+        raise ParameterError(f"duration_s = {duration_s!r} must be a finite number > 0")
+    ts = sensors.sample_time_s
+    nsub = substeps_per_sample(km, ts)
+    n_ticks = int(round(duration_s / ts))
+    if n_ticks < 1:
+        raise ParameterError(f"duration_s = {duration_s} s is shorter than one sample ({ts} s)")
+    m = km.model
+    d = mujoco.MjData(m)
+    t_grid = np.arange(n_ticks + 1) * ts
+    qh, _ = human(t_grid)
+    if not np.all(np.isfinite(qh)):
+        raise ParameterError("the human motion produced non-finite angles")
+    q0 = float(qh[0]) if q0_rad is None else float(q0_rad)
+    initial_state(km, d, q0, float(qh[0]))
+
+    rng = np.random.default_rng(seed)
+    suite = SensorSuite(sensors, rng)
+    suite.reset(q0)
+
+    diag_names = tuple(controller.diagnostic_names)
+    columns = CORE_COLUMNS + EXTRA_COLUMNS + MEAS_COLUMNS + tuple(f"ctrl_{n}" for n in diag_names)
+    buf = TrajectoryBuffer(
+        columns,
+        n_ticks,
+        body_names=tuple(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in km.body_ids)
+        if record_poses
+        else (),
+        site_names=tuple(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_SITE, s) for s in km.site_ids)
+        if record_poses
+        else (),
+    )
+    body_ids = np.array(km.body_ids) if record_poses else None
+    site_ids = np.array(km.site_ids) if record_poses else None
+    hp = km.hyd
+    kq, kd, hq, hd = km.knee_qpos, km.knee_dof, km.human_qpos, km.human_dof
+    a = km.plugin_ids.act_adr
+    cyl = km.plugin_ids.cylinder
+    stiff = km.mech.interface_stiffness_nm_rad
+    pmax = hp.max_pressure_pa
+    ndiag = len(diag_names)
+    i_diag = len(CORE_COLUMNS) + len(EXTRA_COLUMNS) + len(MEAS_COLUMNS)
+    qh_vel = np.diff(qh) / ts  # constant human velocity between samples: exact at the samples
+    status, message = "completed", "ok"
+    every = max(1, n_ticks // 100)
+    t_wall = time.perf_counter()
+    k = 0
+    with km.plugin(d):
+        try:
+            for k in range(n_ticks):
+                t = k * ts
+                d.qpos[hq] = qh[k]
+                d.qvel[hd] = qh_vel[k]
+                q = d.qpos[kq]
+                p1, p2 = d.act[a], d.act[a + 1]
+                f_true = stiff * (qh[k] - q)
+                meas = suite.measure(t, q, f_true, p1, p2)
+                if k == 0:
+                    controller.reset(meas)
+                u = float(controller.update(meas))
+                if not math.isfinite(u):
+                    raise SimulationDiverged(f"controller returned u = {u} at t = {t:.4f} s")
+                u_sat = min(max(u, -hp.valve_limit), hp.valve_limit)
+                d.ctrl[cyl] = u_sat
+
+                row = buf.row()
+                diag = controller.diagnostics()
+                # Same order as CORE_COLUMNS + EXTRA_COLUMNS + MEAS_COLUMNS.
+                row[:i_diag] = (
+                    t, q, d.qvel[kd], qh[k], f_true, p1, p2, u_sat, diag.get("x2d", math.nan),
+                    diag.get("x2d_dot", math.nan), d.act[a + 2], cylinder_torque_nm(p1, p2, hp),
+                    meas.q_rad, meas.qdot_rad_s, meas.f_hm_nm, meas.p1_pa, meas.p2_pa,
+                )  # fmt: skip
+                for j in range(ndiag):
+                    row[i_diag + j] = diag[diag_names[j]]
+                if record_poses:
+                    bpos, bquat, spos = buf.poses()
+                    bpos[:] = d.xpos[body_ids]
+                    bquat[:] = d.xquat[body_ids]
+                    spos[:] = d.site_xpos[site_ids]
+                buf.commit()
+
+                mujoco.mj_step(m, d, nstep=nsub)
+
+                p1n, p2n = d.act[a], d.act[a + 1]
+                if not (math.isfinite(d.qpos[kq]) and math.isfinite(d.qvel[kd]) and p1n < pmax and p2n < pmax):
+                    raise SimulationDiverged(
+                        f"plant diverged at t = {t + ts:.4f} s: q = {d.qpos[kq]:.6g} rad, "
+                        f"qdot = {d.qvel[kd]:.6g} rad/s, P1 = {p1n:.6g} Pa, P2 = {p2n:.6g} Pa "
+                        f"(limit {pmax:g} Pa), u = {u_sat:.4g}"
+                    )
+                if progress is not None and k % every == 0:
+                    progress(k / n_ticks)
+        except SimulationDiverged as exc:
+            status, message = "failed", str(exc)
+        except KeyboardInterrupt:
+            status, message = "interrupted", f"interrupted by the user at t = {k * ts:.3f} s"
+    wall = time.perf_counter() - t_wall
+    if progress is not None:
+        progress(1.0)
+    return SimResult(
+        trajectory=buf.trajectory(), status=status, message=message, wall_time_s=wall, physics_steps=buf.n * nsub
+    )
