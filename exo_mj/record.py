@@ -278,20 +278,16 @@ def _geom_archetype(g: Geom):
     if g.type == "cylinder":  # Rerun cylinders are centred on their origin, like MuJoCo's
         return rr.Cylinders3D(lengths=[2 * half_len], radii=[r], centers=[g.pos], **common)
     # Rerun capsules run from their origin to +length along local z; MuJoCo's are centred.
-    start = np.asarray(g.pos) - _rotate(g.quat, (0.0, 0.0, half_len))
-    return rr.Capsules3D(lengths=[2 * half_len], radii=[r], translations=[start], **common)
+    import mujoco
 
-
-def _rotate(wxyz: Sequence[float], v: Sequence[float]) -> np.ndarray:
-    w, x, y, z = wxyz
-    u = np.array([x, y, z])
-    v = np.asarray(v, dtype=np.float64)
-    return v + 2.0 * np.cross(u, np.cross(u, v) + w * v)
+    offset = np.zeros(3)
+    mujoco.mju_rotVecQuat(offset, np.array([0.0, 0.0, half_len]), np.asarray(g.quat))
+    return rr.Capsules3D(lengths=[2 * half_len], radii=[r], translations=[np.asarray(g.pos) - offset], **common)
 
 
 # --------------------------------------------------------------------------- Rerun writer
 
-_CYLINDER_RADIUS_M = 0.012  # display only; the model has no visual cylinder
+_CYLINDER_RADIUS_M = 0.012  # display only: the model has the cylinder's end sites, no cylinder geom
 
 
 def _time_index(t_s: np.ndarray):
@@ -326,11 +322,6 @@ def _send_scene(rec, traj: Trajectory, scene: Scene | None, index) -> None:
 
     rec.log("world", rr.ViewCoordinates.RIGHT_HAND_Z_UP, static=True, strict=True)  # MuJoCo is z-up
     if scene is not None:
-        missing = set(scene.body_names) - set(traj.body_names)
-        if missing:
-            raise ValueError(
-                f"scene bodies {sorted(missing)} have no recorded pose; trajectory bodies are {traj.body_names}"
-            )
         for g in scene.geoms:
             rec.log(_world(g.body, g.name), _geom_archetype(g), static=True, strict=True)
     if traj.n == 0:
@@ -382,6 +373,11 @@ def log_trajectory(
             f"give exactly one of rrd_path, spawn, connect_url (got rrd_path={rrd_path!r}, "
             f"spawn={spawn!r}, connect_url={connect_url!r})"
         )
+    # Check before opening the sink, so a bad call leaves no half-written file behind.
+    if not np.isfinite(traj.t_s).all():
+        raise ValueError("t_s has non-finite values; the Rerun time index needs finite times")
+    if scene is not None and (missing := set(scene.body_names) - set(traj.body_names)):
+        raise ValueError(f"scene bodies {sorted(missing)} have no recorded pose; trajectory has {traj.body_names}")
     bp = blueprint()
     rec = rr.RecordingStream(app_id, recording_id=uuid.uuid4())
     if rrd_path is not None:

@@ -285,6 +285,7 @@ def test_scene_body_without_pose_fails_loudly(tmp_path, scene):
     traj.body_quat = traj.body_quat[:, :1]
     with pytest.raises(ValueError, match="no recorded pose"):
         record.log_trajectory(traj, rrd_path=tmp_path / "x.rrd", scene=scene)
+    assert not (tmp_path / "x.rrd").exists()  # checked before the file is opened
 
 
 # --------------------------------------------------------------------------- sinks

@@ -1,0 +1,264 @@
+"""Physics of the plant: conservation laws, analytic limits, stiff-solver cross-check, errors."""
+
+from __future__ import annotations
+
+import math
+
+import mujoco
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+from scipy.optimize import brentq
+
+from exo_mj.human import Hold, SumOfSines
+from exo_mj.hydraulics import eq1_rhs, null_pressures, orifice_root
+from exo_mj.model import ModelError, load_model
+from exo_mj.params import SensorParams
+from exo_mj.sim import initial_state, simulate
+
+from conftest import default_xml, set_numeric
+
+NOISELESS = SensorParams(force_noise_nm=0.0, pressure_noise_pa=0.0)
+
+
+class ValveSequence:
+    """Open-loop controller: piecewise-constant u from (t_start, u) pairs."""
+
+    diagnostic_names: tuple[str, ...] = ()
+
+    def __init__(self, steps):
+        self.steps = steps
+
+    def u(self, t: float) -> float:
+        val = 0.0
+        for t0, v in self.steps:
+            if t >= t0 - 1e-12:
+                val = v
+        return val
+
+    def reset(self, meas) -> None:
+        pass
+
+    def update(self, meas) -> float:
+        return self.u(meas.t_s)
+
+    def diagnostics(self) -> dict:
+        return {}
+
+
+def test_oil_mass_conserved_with_closed_valve(write_model):
+    """Valve closed, no leakage: ρ ∝ exp(P/βe) so m_i ∝ V_i·exp(P_i/βe) is invariant.
+
+    The human spring drives the shank so both volumes change.  Tolerance 1e-5 relative: the
+    semi-implicit step freezes V during a 0.25 ms step, an O(dt) error measured at ~2e-6.
+    """
+    xml = set_numeric(default_xml(), "hyd_leakage_m3_s_pa", "0")
+    km = load_model(write_model(xml))
+    human = SumOfSines(amplitudes_rad=(0.3,), frequencies_hz=(0.5,), phases_rad=(0.0,), offset_rad=0.2)
+    res = simulate(km, ValveSequence([(0.0, 0.0)]), human, duration_s=4.0, sensors=NOISELESS)
+    tr = res.trajectory
+    hp = km.hyd
+    assert res.status == "completed"
+    assert np.ptp(tr["p1_pa"]) > 5e5, "the spring must actually compress the oil for the test to mean anything"
+    for p, v in zip((tr["p1_pa"], tr["p2_pa"]), hp.chamber_volumes_m3(tr["q_rad"])):
+        mass = v * np.exp(p / hp.bulk_modulus_pa)
+        assert np.max(np.abs(mass / mass[0] - 1.0)) < 1e-5
+
+
+def test_steady_speed_matches_orifice_equation(write_model):
+    """Constant opening, no gravity, no spring, no leakage: the steady speed solves
+
+        kq1·u·√(Ps − P1) = A1·h·v,  kq2·u·√(P2 − Pr) = A2·h·v,
+        h·(A1·P1 − A2·P2) = B·v + A·S(v)          (q̇ = −v for u > 0)
+
+    Tolerance 0.2 %: the laminar smoothing changes g(Δp) by (Δp_lam/Δp)²/4 ≈ 1e-4 here.
+    """
+    xml = default_xml().replace('gravity="0 0 -9.81"', 'gravity="0 0 0"')
+    xml = set_numeric(xml, "hyd_leakage_m3_s_pa", "0")
+    km = load_model(write_model(xml), interface_stiffness_nm_rad=0.0)
+    hp, mech = km.hyd, km.mech
+    u = 0.2
+    res = simulate(km, ValveSequence([(0.0, u)]), Hold(1.4), duration_s=2.5, sensors=NOISELESS)
+    v_sim = -float(np.mean(res.trajectory["qdot_rad_s"][-50:]))
+
+    def residual(v: float) -> float:
+        p1 = hp.supply_pressure_pa - (hp.area_1_m2 * hp.moment_arm_m * v / (hp.flow_gain_1 * u)) ** 2
+        p2 = hp.return_pressure_pa + (hp.area_2_m2 * hp.moment_arm_m * v / (hp.flow_gain_2 * u)) ** 2
+        friction = mech.damping_nms * v + hp.coulomb_nm * 2 / math.pi * math.atan(hp.coulomb_slope_s_rad * v)
+        return hp.moment_arm_m * (hp.area_1_m2 * p1 - hp.area_2_m2 * p2) - friction
+
+    v_ref = brentq(residual, 1e-6, 2.0)
+    assert abs(v_sim - v_ref) / v_ref < 2e-3
+
+
+def test_payload_gravity_torque_after_xml_edit(write_model):
+    """After editing the payload mass in a copy of the XML, qfrc_bias at rest equals
+    (m_s·l_s + m_p·l_p)·g·sin q.  Tolerance 1e-9 relative (floating point only)."""
+    xml = default_xml().replace('<inertial pos="0 0 0" mass="0" diaginertia="0 0 0"/>',
+                                '<inertial pos="0 0 0" mass="1.72" diaginertia="0 0 0"/>')
+    km = load_model(write_model(xml))
+    m = km.model
+    d = mujoco.MjData(m)
+    mgl = 9.81 * (1.8 * 0.34478623253582774 + 1.72 * 0.40)
+    assert km.mech.gravity_nm == pytest.approx(mgl, rel=1e-9)
+    assert km.mech.payload_kg == 1.72
+    for q in (-0.5, 0.3, 1.2):
+        d.qpos[:] = 0.0
+        d.qpos[km.knee_qpos] = q
+        d.qpos[km.human_qpos] = q  # spring relaxed
+        mujoco.mj_forward(m, d)
+        # qfrc_bias is the torque needed to hold the posture: +m g l_c sin q.
+        assert d.qfrc_bias[km.knee_dof] == pytest.approx(mgl * math.sin(q), rel=1e-9)
+
+
+def _radau_error(dt_s: float) -> tuple[float, float]:
+    """Max |Δq| [rad] and max |ΔP|/Ps of the MuJoCo plant against Radau on Eq. 1."""
+    overrides = {"hyd_leakage_m3_s_pa": 0.0, "hyd_laminar_dp_pa": 0.0, "hyd_spool_bandwidth_rad_s": 0.0}
+    km = load_model(interface_stiffness_nm_rad=0.0, hyd_overrides=overrides)
+    km.model.opt.timestep = dt_s
+    steps = [(0.0, 0.3), (0.3, -0.4), (0.6, 0.15), (0.9, -0.05), (1.2, 0.5), (1.5, 0.0)]
+    valve = ValveSequence(steps)
+    duration = 1.8
+    tr = simulate(km, valve, Hold(0.0), duration_s=duration, sensors=NOISELESS).trajectory
+    hp, mech = km.hyd, km.mech
+    y = np.array([0.0, 0.0, *null_pressures(0.0, hp)])
+    breaks = [s[0] for s in steps] + [duration]
+    t = tr["t_s"]
+    ys = []
+    for i, (t0, t1) in enumerate(zip(breaks[:-1], breaks[1:])):
+        u = steps[i][1]
+        sol = solve_ivp(
+            eq1_rhs, (t0, t1), y, method="Radau", rtol=1e-9, atol=[1e-10, 1e-9, 1e-2, 1e-2],
+            dense_output=True, args=(lambda _t, u=u: u, hp, mech.J_kgm2, mech.gravity_nm, mech.damping_nms),
+        )  # fmt: skip
+        sel = (t >= t0 - 1e-12) & (t < t1 - 1e-12)
+        ys.append(sol.sol(t[sel]))
+        y = sol.y[:, -1]
+    ref = np.hstack(ys)
+    q_err = float(np.max(np.abs(ref[0] - tr["q_rad"])))
+    p_err = max(np.max(np.abs(ref[2] - tr["p1_pa"])), np.max(np.abs(ref[3] - tr["p2_pa"]))) / hp.supply_pressure_pa
+    assert np.ptp(tr["q_rad"]) > 0.3 and np.max(tr["p2_pa"]) > hp.supply_pressure_pa, "sequence must excite the plant"
+    return q_err, float(p_err)
+
+
+def test_plant_matches_stiff_radau_reference():
+    """Issue criterion: pressure error < 1 % of Ps and angle error < 1e-3 rad over a valve
+    sequence that reverses flow, intensifies chamber 2 above Ps and travels 0.4 rad."""
+    q_err, p_err = _radau_error(2.5e-4)
+    assert p_err < 0.01
+    assert q_err < 1e-3
+
+
+def test_halving_dt_does_not_increase_error():
+    """First-order scheme: halving dt should roughly halve the error; require it not to grow
+    (and to shrink by at least 25 %, which a broken coupling would not)."""
+    e1 = _radau_error(5e-4)
+    e2 = _radau_error(2.5e-4)
+    assert e2[0] <= 0.75 * e1[0]
+    assert e2[1] <= 0.75 * e1[1]
+
+
+def test_oil_column_natural_frequency():
+    """Closed valve, no leakage/damping/friction/spring: small oscillations about q = 0 have
+    ω² = (h²βe(A1²/V1 + A2²/V2) + m g l_c)/J.  Tolerance 0.5 % (period from zero crossings)."""
+    km = load_model(
+        interface_stiffness_nm_rad=0.0, hyd_overrides={"hyd_leakage_m3_s_pa": 0.0, "knee_coulomb_nm": 0.0}
+    )
+    m = km.model
+    m.dof_damping[km.knee_dof] = 0.0
+    d = mujoco.MjData(m)
+    initial_state(km, d, 0.0, 0.0)
+    d.qvel[km.knee_dof] = 0.01
+    n = 8000
+    qs = np.empty(n)
+    with km.plugin(d):
+        for i in range(n):
+            mujoco.mj_step(m, d)
+            qs[i] = d.qpos[km.knee_qpos]
+    t = np.arange(1, n + 1) * m.opt.timestep
+    zc = np.where((qs[:-1] < 0) & (qs[1:] >= 0))[0]
+    tc = t[zc] - qs[zc] / (qs[zc + 1] - qs[zc]) * m.opt.timestep
+    w_sim = 2 * math.pi / np.mean(np.diff(tc))
+    w_ref = math.sqrt((km.hyd.hydraulic_stiffness_nm_rad(0.0) + km.mech.gravity_nm) / km.mech.J_kgm2)
+    assert abs(w_sim - w_ref) / w_ref < 5e-3
+
+
+def test_orifice_root_limits():
+    """g(Δp) → sign·√|Δp| far from 0 (rel 1e-3 at 30·Δp_lam) and Δp/√Δp_lam near 0;
+    its analytic slope matches a central difference to 1e-6 relative."""
+    lam = 5e4
+    for dp in (-3e6, 1.5e6):
+        assert orifice_root(dp, lam)[0] == pytest.approx(math.copysign(math.sqrt(abs(dp)), dp), rel=1e-3)
+    assert orifice_root(10.0, lam)[0] == pytest.approx(10.0 / math.sqrt(lam), rel=1e-6)
+    for dp in (-2e5, -10.0, 3e4, 7e6):
+        h = 1e-3 * max(abs(dp), 1.0)
+        num = (orifice_root(dp + h, lam)[0] - orifice_root(dp - h, lam)[0]) / (2 * h)
+        assert orifice_root(dp, lam)[1] == pytest.approx(num, rel=1e-6)
+
+
+def test_pressures_are_mujoco_state():
+    """[P1, P2, x_v] live in d.act: mj_getState/mj_setState replays the run bit for bit."""
+    km = load_model()
+    m = km.model
+    d = mujoco.MjData(m)
+    initial_state(km, d, 0.3, 0.35)
+    d.ctrl[km.plugin_ids.cylinder] = 0.2
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    state = np.empty(mujoco.mj_stateSize(m, spec))
+    with km.plugin(d):
+        mujoco.mj_step(m, d, nstep=100)
+        mujoco.mj_getState(m, d, state, spec)
+        mujoco.mj_step(m, d, nstep=200)
+        first = np.concatenate([d.qpos, d.act])
+        mujoco.mj_setState(m, d, state, spec)
+        mujoco.mj_step(m, d, nstep=200)
+        second = np.concatenate([d.qpos, d.act])
+    assert np.array_equal(first, second)
+
+
+def test_same_inputs_same_output():
+    """Determinism, noise included: same seed → identical trajectories; other seed → not."""
+    km = load_model()
+    human = SumOfSines()
+    runs = [simulate(km, ValveSequence([(0.0, 0.05)]), human, duration_s=0.5, seed=s).trajectory for s in (3, 3, 4)]
+    for name in ("q_rad", "p1_pa", "meas_f_hm_nm"):
+        assert np.array_equal(runs[0][name], runs[1][name])
+    assert not np.array_equal(runs[0]["meas_f_hm_nm"], runs[2]["meas_f_hm_nm"])
+
+
+@pytest.mark.parametrize("name", ["hyd_bulk_modulus_pa", "hyd_flow_gain_2", "knee_coulomb_nm"])
+def test_missing_numeric_is_named(write_model, name):
+    xml = "\n".join(line for line in default_xml().splitlines() if f'name="{name}"' not in line)
+    with pytest.raises(ModelError, match=name):
+        load_model(write_model(xml))
+
+
+def test_out_of_range_numeric_names_range(write_model):
+    xml = set_numeric(default_xml(), "hyd_bulk_modulus_pa", "-5")
+    with pytest.raises(ModelError, match=r"hyd_bulk_modulus_pa.*valid range"):
+        load_model(write_model(xml))
+
+
+def test_malformed_and_incomplete_models(write_model, tmp_path):
+    with pytest.raises(ModelError, match="not found"):
+        load_model(tmp_path / "nope.xml")
+    with pytest.raises(ModelError, match="malformed"):
+        load_model(write_model(default_xml()[:-40]))
+    xml = default_xml().replace('name="payload"', 'name="cargo"')
+    with pytest.raises(ModelError, match=r"no body named 'payload'.*cargo"):
+        load_model(write_model(xml))
+    xml = default_xml().replace('integrator="Euler"', 'integrator="RK4"')
+    with pytest.raises(ModelError, match="integrator"):
+        load_model(write_model(xml))
+
+
+def test_divergence_is_reported_with_time_and_state(write_model):
+    """A human spring of 5000 N·m/rad pressing 1 rad against a closed valve compresses
+    chamber 1 past hyd_max_pressure_pa: the run stops as 'failed', naming the time and the
+    state, and keeps the rows simulated so far."""
+    xml = set_numeric(default_xml(), "hyd_max_pressure_pa", "4.7e6")
+    km = load_model(write_model(xml), interface_stiffness_nm_rad=5000.0)
+    res = simulate(km, ValveSequence([(0.0, 0.0)]), Hold(1.0), q0_rad=0.0, duration_s=2.0, sensors=NOISELESS)
+    assert res.status == "failed"
+    assert "diverged at t =" in res.message and "P1 =" in res.message
+    assert 0 < res.trajectory.n < 200
