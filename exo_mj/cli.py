@@ -1,0 +1,141 @@
+"""Command line: argument parsing and error reporting only.
+
+    exo-mj run     --experiment set1|set2|set3|set4 [--high fdrc|farc] [--low c1|c2|c3] ... --out DIR
+    exo-mj table1  --out DIR [--workers N]
+    exo-mj replay  --valve FILE.csv --out DIR
+    exo-mj bench   [--json PATH]
+
+Bad input ends with one line ``exo-mj: error: …`` on stderr and exit code 2; a failed
+(diverged) run exits 1 and an interrupted one 130, both after writing their partial outputs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from .experiments import EXPERIMENTS, HIGH_LEVEL, LOW_LEVEL
+
+
+EXIT_CODES = {"completed": 0, "failed": 1, "interrupted": 130}
+
+
+def _add_model(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--model", type=Path, default=None, help="MJCF file (default: the embedded models/knee_exo.xml)")
+
+
+def _add_rerun(p: argparse.ArgumentParser) -> None:
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--rrd", type=Path, default=None, help="write the Rerun recording here (default: DIR/run.rrd)")
+    g.add_argument("--spawn", action="store_true", help="stream live to a newly spawned Rerun viewer")
+    g.add_argument("--connect", metavar="URL", default=None, help="stream live to a running viewer (rerun+http://…/proxy)")
+    g.add_argument("--no-rrd", action="store_true", help="no Rerun output")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="exo-mj", description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="simulate one experiment (Set1–Set4)")
+    run.add_argument("--experiment", required=True, choices=EXPERIMENTS)
+    run.add_argument("--high", choices=HIGH_LEVEL, default=None, help="high-level force loop (Set2–4; default farc)")
+    run.add_argument("--low", choices=LOW_LEVEL, default=None, help="low-level motion loop (default: c1 for set2, else c3)")
+    _add_model(run)
+    run.add_argument("--payload-kg", type=float, default=None, help="payload mass [kg] (Set4 default 1.72)")
+    run.add_argument("--duration", type=float, default=None, help="simulated time [s]")
+    run.add_argument("--seed", type=int, default=0, help="seed of the human motion and sensor noise")
+    run.add_argument("--out", type=Path, required=True, help="output directory")
+    _add_rerun(run)
+
+    t1 = sub.add_parser("table1", help="reproduce the paper's Table 1 (7 runs, in parallel)")
+    _add_model(t1)
+    t1.add_argument("--duration", type=float, default=None, help="simulated time per row [s]")
+    t1.add_argument("--seed", type=int, default=0)
+    t1.add_argument("--workers", type=int, default=None, help="parallel processes (default: CPU count)")
+    t1.add_argument("--out", type=Path, required=True)
+
+    rp = sub.add_parser("replay", help="open-loop run from a valve command CSV (t_s,u)")
+    rp.add_argument("--valve", type=Path, required=True)
+    _add_model(rp)
+    rp.add_argument("--duration", type=float, default=None)
+    rp.add_argument("--out", type=Path, required=True)
+    _add_rerun(rp)
+
+    bn = sub.add_parser("bench", help="measure µs per physics step: raw MuJoCo vs plant vs closed loop")
+    _add_model(bn)
+    bn.add_argument("--seconds", type=float, default=5.0, help="simulated seconds per measurement")
+    bn.add_argument("--json", type=Path, default=None, help="also write the numbers as JSON")
+    return ap
+
+
+def _sink(args):
+    from .runner import RerunSink
+
+    return RerunSink(rrd_path=args.rrd, spawn=args.spawn, connect_url=args.connect, enabled=not args.no_rrd)
+
+
+def _report(result: dict) -> int:
+    m = result["metrics"]
+    print(
+        f"{result['status']}: f_hm_nrms = {m['f_hm_nrms']:.4g} N*m*s/rad, f_hm_rms = {m['f_hm_rms']:.4g} N*m, "
+        f"track_err_rms = {m['track_err_rms_rad']:.3g} rad -> {result['outputs']['timeseries']}"
+    )
+    if result["status"] != "completed":
+        print(f"exo-mj: {result['status']}: {result['message']} (partial outputs written)", file=sys.stderr)
+    return EXIT_CODES[result["status"]]
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    from .model import ModelError
+    from .params import ParameterError
+    from .runner import OutputError
+
+    try:
+        if args.command == "run":
+            from .experiments import configure
+            from .runner import run_experiment, stderr_progress
+
+            cfg = configure(
+                args.experiment, high=args.high, low=args.low, payload_kg=args.payload_kg,
+                duration_s=args.duration, seed=args.seed,
+            )  # fmt: skip
+            res = run_experiment(
+                cfg, out_dir=args.out, model_path=args.model, sink=_sink(args),
+                progress=stderr_progress(f"{cfg.experiment}"),
+            )  # fmt: skip
+            return _report(res)
+        if args.command == "replay":
+            from .runner import run_replay
+
+            return _report(run_replay(args.valve, out_dir=args.out, model_path=args.model,
+                                      duration_s=args.duration, sink=_sink(args)))  # fmt: skip
+        if args.command == "table1":
+            from .table1 import run_table1
+
+            table = run_table1(args.out, model_path=args.model, duration_s=args.duration, seed=args.seed,
+                               workers=args.workers)  # fmt: skip
+            print((Path(args.out) / "table1.md").read_text())
+            return 0 if all(r["status"] == "completed" for r in table["rows"]) else 1
+        if args.command == "bench":
+            from .bench import run_bench
+
+            out = run_bench(model_path=args.model, seconds=args.seconds)
+            for k, v in out.items():
+                print(f"{k:>28s}: {v:.4g}" if isinstance(v, float) else f"{k:>28s}: {v}")
+            if args.json:
+                args.json.write_text(json.dumps(out, indent=2, sort_keys=True))
+            return 0
+    except (ModelError, ParameterError, OutputError) as exc:
+        print(f"exo-mj: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("exo-mj: interrupted", file=sys.stderr)
+        return 130
+    return 2  # pragma: no cover - argparse guarantees a command
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

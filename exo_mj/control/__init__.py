@@ -1,0 +1,43 @@
+"""Controllers of the knee exoskeleton: the paper's adaptive robust cascade and the protocol
+user controllers follow.
+
+* :mod:`.base` — the :class:`Controller` protocol (start here to write your own; see
+  :mod:`.examples` for a template).
+* :mod:`.nominal` — :class:`NominalModel`, the controller's belief θ̂(0) (paper Eq. 6).
+* :mod:`.projection` — Yao's discontinuous projection (Eqs. 14, 23).
+* :mod:`.force_loop` — FDRC/FARC high-level loop (Eqs. 7–14).
+* :mod:`.reference_filter` — α1 → (x2d, ẋ2d).
+* :mod:`.motion_loops` — C1 (Eq. 25) and C2/C3 (Eqs. 16–23).
+* :mod:`.cascade` — :class:`CascadeController`, :class:`TrackingController`, :func:`make_controller`.
+* :mod:`.reduced_order` — the paper's reduced-order plant, for tests.
+"""
+
+from exo_mj.control.base import Controller
+from exo_mj.control.cascade import (
+    DIAGNOSTIC_NAMES,
+    CascadeController,
+    TrackingController,
+    make_controller,
+)
+from exo_mj.control.examples import AdmittanceController
+from exo_mj.control.force_loop import ForceLoop
+from exo_mj.control.motion_loops import ARCMotionLoop, PIDFeedforwardLoop
+from exo_mj.control.nominal import NominalModel
+from exo_mj.control.projection import proj, projected_update
+from exo_mj.control.reference_filter import ReferenceFilter
+
+__all__ = [
+    "DIAGNOSTIC_NAMES",
+    "ARCMotionLoop",
+    "AdmittanceController",
+    "CascadeController",
+    "Controller",
+    "ForceLoop",
+    "NominalModel",
+    "PIDFeedforwardLoop",
+    "ReferenceFilter",
+    "TrackingController",
+    "make_controller",
+    "proj",
+    "projected_update",
+]

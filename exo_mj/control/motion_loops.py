@@ -1,0 +1,220 @@
+"""Low-level motion loops C1 (Eq. 25) and C2/C3 (Eqs. 16–23): make x2 = q track x2d.
+
+All use x2 = ``meas.q_rad`` (the encoder) and z2 = x2 − x2d (Eq. 16), and return the valve
+command saturated to ±valve_limit together with the unsaturated one.
+
+Scaling note (low level). The paper's Γ2 = 2e3 is in units that cannot be recovered (NOTES
+§2: in SI φ2 ≈ 1/1200 s², so Γ2 = 2e3 would adapt far too slowly to matter). We fix the
+linearised adaptation dynamics instead. With θ̃e = θ̂e − θe and the control law of Eq. 18,
+ż2 = −k2·z2 − φ2·θ̃e and θ̃e' = Γ2·φ2·z2, i.e. s² + k2·s + Γ2·φ2² = 0. Choosing
+Γ2 = γ2/φ̂2(0)² with γ2 = 200 1/s² and k2 = 30 1/s puts the poles at −10 and −20 1/s, so the
+estimate settles in ≈ 0.5 s, as in the paper's Fig. 4. Γ2 is then in 1/s⁶.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, NamedTuple, Protocol
+
+from exo_mj.control.base import check_smooth_terms, config_dict
+from exo_mj.control.force_loop import ROBUST_OPTIONS
+from exo_mj.control.nominal import NominalModel
+from exo_mj.control.projection import projected_update
+from exo_mj.measurement import Measurement
+from exo_mj.params import ParameterError, Range, _check
+
+_POSITIVE = Range(0.0, math.inf, lo_open=True)
+_NONNEG = Range(0.0, math.inf)
+_TS = Range(0.0, 1.0, lo_open=True)
+
+
+class MotionOutput(NamedTuple):
+    z2_rad: float  #: z2 = x2 − x2d [rad]
+    theta_hat_e: float  #: θ̂e used for this sample [rad/s³]; NaN for loops without one
+    u_raw: float  #: command before saturation [-]
+    u: float  #: command after saturation to ±valve_limit [-]
+
+
+class MotionLoop(Protocol):
+    """What :class:`~exo_mj.control.cascade.CascadeController` needs from a motion loop."""
+
+    nominal: NominalModel
+    sample_time_s: float
+
+    def initial_state(self) -> Any: ...
+
+    def step(
+        self, state: Any, meas: Measurement, x2d_rad: float, x2d_dot_rad_s: float
+    ) -> tuple[Any, MotionOutput]: ...
+
+    def config_dict(self) -> dict[str, Any]: ...
+
+
+def _saturate(u_raw: float, limit: float) -> float:
+    return min(max(u_raw, -limit), limit)
+
+
+@dataclass(frozen=True)
+class PIDState:
+    z2_integral_rad_s: float  #: ∫z2 dt [rad·s]; stays 0 when ki = 0
+
+
+@dataclass(frozen=True)
+class PIDFeedforwardLoop:
+    """C1, Eq. 25: u = kp·z2 − VF·ẋ2d (+ ki·∫z2 dt + kd·ż2, both off by default).
+
+    Signs: u > 0 drives q̇ < 0, so z2 > 0 needs u > 0, and ẋ2d > 0 needs u < 0. VF = 0.6 s/rad
+    is the inverse of the valve's no-load velocity gain (the plant's kq is chosen to match,
+    NOTES §2), so with kp = 30 1/rad the nominal tracking error decays at kp/VF = 50 1/s.
+    ż2 uses the velocity estimate ``meas.qdot_rad_s``. If ki > 0 the integral uses
+    conditional integration: it is frozen while the valve saturates and z2 would drive u
+    further into saturation.
+    """
+
+    nominal: NominalModel  #: supplies valve_limit
+    sample_time_s: float = 0.01  #: ts [s]
+    kp_per_rad: float = 30.0  #: kp [1/rad]; paper
+    vf_s_per_rad: float = 0.6  #: VF [s/rad]; paper
+    ki_per_rad_s: float = 0.0  #: ki [1/(rad·s)]; paper's C1 is a P + feedforward law
+    kd_s_per_rad: float = 0.0  #: kd [s/rad]; off: the encoder is coarse (paper)
+
+    def __post_init__(self) -> None:
+        _check(
+            self,
+            {
+                "sample_time_s": _TS,
+                "kp_per_rad": _NONNEG,
+                "vf_s_per_rad": _NONNEG,
+                "ki_per_rad_s": _NONNEG,
+                "kd_s_per_rad": _NONNEG,
+            },
+        )
+
+    def initial_state(self) -> PIDState:
+        return PIDState(0.0)
+
+    def step(
+        self, state: PIDState, meas: Measurement, x2d_rad: float, x2d_dot_rad_s: float
+    ) -> tuple[PIDState, MotionOutput]:
+        z2 = meas.q_rad - x2d_rad
+        u_raw = (
+            self.kp_per_rad * z2
+            - self.vf_s_per_rad * x2d_dot_rad_s
+            + self.ki_per_rad_s * state.z2_integral_rad_s
+            + self.kd_s_per_rad * (meas.qdot_rad_s - x2d_dot_rad_s)
+        )
+        limit = self.nominal.valve_limit
+        winding_up = abs(u_raw) > limit and z2 * u_raw > 0.0
+        if self.ki_per_rad_s > 0.0 and not winding_up:
+            state = PIDState(state.z2_integral_rad_s + self.sample_time_s * z2)
+        return state, MotionOutput(z2, math.nan, u_raw, _saturate(u_raw, limit))
+
+    def config_dict(self) -> dict[str, Any]:
+        return config_dict(self, exclude=("nominal",))
+
+
+@dataclass(frozen=True)
+class ARCState:
+    theta_hat_e: float  #: θ̂e, estimate of the constant lumped disturbance [rad/s³]
+
+
+@dataclass(frozen=True)
+class ARCMotionLoop:
+    """C2 (γ2 = 0, deterministic robust) and C3 (γ2 > 0, adaptive robust), Eqs. 16–23.
+
+    Design model (Eq. 15): ẋ2 = σ(x2)·Q_L + φ2(x2)·θe + Δ̃e2, σ and φ2 from
+    :class:`NominalModel` (Eq. 6). Per sample:
+
+    * α2 = α2a + α2s1 + α2s2 (Eq. 18): α2a = (ẋ2d − φ2·θ̂e)/σ, α2s1 = −k2s1·z2/σ,
+      k2s1 = g2·‖Γ2φ2‖² + k2, giving ż2 = −k2s1·z2 − φ2θ̃e + Δ̃e2 + σα2s2 (Eq. 20);
+    * α2s2: ``"linear"`` (default, 0; the paper's experiments) or ``"smooth"``:
+      α2s2 = −h2²/(4ε2)·z2/σ with h2 = |φ2|·θeM + δ2, θeM = 2·θe_max, δ2 ≥ sup|Δ̃e2|.
+      It satisfies Eq. 19: z2·σ·α2s2 = −h2²z2²/(4ε2) ≤ 0, and with |θ̃e| ≤ θeM (projection),
+      z2(−φ2θ̃e + Δ̃e2 + σα2s2) ≤ h2|z2| − h2²z2²/(4ε2) ≤ ε2;
+    * u = α2 / (A1/V1·kq1·√|ΔP1| + A2/V2·kq2·√|ΔP2|) (Eq. 22) from the *measured* pressures,
+      branch chosen by sign(α2) (NOTES §1), each ΔP floored at min_dp_fraction·Ps;
+    * θ̂e ← clip(θ̂e + ts·Proj(Γ2·τ2)), τ2 = ω2·φ2·z2 (Eq. 23), frozen while |u_raw| exceeds
+      the valve limit: the plant then does not receive α2, so z2 no longer measures the
+      parameter error and adapting on it would wind θ̂e up (anti-windup).
+
+    Theorem A (Eq. 24): V_s2 = ω2z2²/2 ≤ e^(−λ2t)V_s2(0) + ω2ε2/λ2·(1 − e^(−λ2t)), λ2 = 2k2.
+
+    Defaults: k2 = 30 1/s, ω2 = 1, g2 = 0 (paper); γ2 = 200 1/s² (module scaling note);
+    θe_max = 0.6 rad/s / φ̂2(0): 0.6 rad/s is the velocity that an internal leakage of
+    2e-12 m³/(s·Pa) (NOTES §2) spills across the full Ps − Pr (2e-12·4.55e6/(A1·h) =
+    0.58 rad/s), the largest slowly varying flow error we expect. On the full plant (Set2
+    motion, FARC+C3) φ̂2·θ̂e ranged over −0.05 … −0.38 rad/s, so a 0.3 rad/s bound was hit
+    and held the estimate on it; min_dp_fraction = 0.02 keeps ΔP ≥ 92 kPa, so the
+    valve gain cannot be taken as less than 1/5 of its mid-pressure value (√(2.28/0.092)).
+    """
+
+    nominal: NominalModel  #: σ, φ2, geometry, valve
+    sample_time_s: float = 0.01  #: ts [s]
+    k2_per_s: float = 30.0  #: k2 [1/s]; paper
+    omega2: float = 1.0  #: ω2, weight of V_s2 [-]; paper
+    g2: float = 0.0  #: g2 ≥ 0, such that g2·‖Γ2φ2‖² is in 1/s [SI]; paper: 0
+    gamma2_per_s2: float = 200.0  #: γ2 [1/s²], Γ2 = γ2/φ̂2(0)²; C3 200, C2 0
+    theta_e_velocity_bound_rad_s: float = 0.6  #: φ̂2(0)·θe_max [rad/s]
+    min_dp_fraction: float = 0.02  #: floor of each ΔP in Eq. 22, as a fraction of Ps [-]
+    robust2: str = "linear"  #: α2s2 option, one of ROBUST_OPTIONS
+    eps2_rad2_per_s: float | None = None  #: ε2 > 0 [rad²/s]; required by "smooth"
+    delta2_rad_s: float | None = None  #: δ2 ≥ sup|Δ̃e2| [rad/s]; required by "smooth"
+    gamma2_per_s6: float = field(init=False)  #: Γ2 [1/s⁶], derived
+    theta_e_max_rad_s3: float = field(init=False)  #: θe_max [rad/s³], derived
+
+    def __post_init__(self) -> None:
+        _check(
+            self,
+            {
+                "sample_time_s": _TS,
+                "k2_per_s": _POSITIVE,
+                "omega2": _POSITIVE,
+                "g2": _NONNEG,
+                "gamma2_per_s2": _NONNEG,
+                "theta_e_velocity_bound_rad_s": _POSITIVE,
+                "min_dp_fraction": Range(0.0, 1.0, lo_open=True),
+            },
+        )
+        if self.robust2 not in ROBUST_OPTIONS:
+            raise ParameterError(
+                f"ARCMotionLoop.robust2 = {self.robust2!r}; valid: {ROBUST_OPTIONS}"
+            )
+        if self.robust2 == "smooth":
+            check_smooth_terms(self, "eps2_rad2_per_s", "delta2_rad_s")
+        phi2_0 = self.nominal.phi2_s2(0.0)
+        object.__setattr__(self, "gamma2_per_s6", self.gamma2_per_s2 / phi2_0**2)
+        object.__setattr__(self, "theta_e_max_rad_s3", self.theta_e_velocity_bound_rad_s / phi2_0)
+
+    def initial_state(self) -> ARCState:
+        """θ̂e(0) = 0 (paper)."""
+        return ARCState(0.0)
+
+    def step(
+        self, state: ARCState, meas: Measurement, x2d_rad: float, x2d_dot_rad_s: float
+    ) -> tuple[ARCState, MotionOutput]:
+        m = self.nominal
+        x2 = meas.q_rad
+        z2 = x2 - x2d_rad
+        sigma, phi2 = m.sigma_1_m2(x2), m.phi2_s2(x2)
+        th_e, th_max = state.theta_hat_e, self.theta_e_max_rad_s3
+        k2s = self.g2 * (self.gamma2_per_s6 * phi2) ** 2 + self.k2_per_s
+        if self.robust2 == "smooth":
+            h2 = abs(phi2) * 2.0 * th_max + self.delta2_rad_s
+            k2s += h2 * h2 / (4.0 * self.eps2_rad2_per_s)
+        alpha2 = (x2d_dot_rad_s - phi2 * th_e - k2s * z2) / sigma
+        gain = m.valve_gain_m2_s(
+            x2, meas.p1_pa, meas.p2_pa, alpha2 >= 0.0, self.min_dp_fraction * m.supply_pressure_pa
+        )
+        u_raw = alpha2 / gain
+        if abs(u_raw) <= m.valve_limit:
+            rate = self.gamma2_per_s6 * self.omega2 * phi2 * z2
+            state = ARCState(float(projected_update(th_e, rate, -th_max, th_max, self.sample_time_s)))
+        return state, MotionOutput(z2, th_e, u_raw, _saturate(u_raw, m.valve_limit))
+
+    def config_dict(self) -> dict[str, Any]:
+        return {
+            **config_dict(self, exclude=("nominal",)),
+            "gamma2_per_s6": self.gamma2_per_s6,
+            "theta_e_max_rad_s3": self.theta_e_max_rad_s3,
+        }

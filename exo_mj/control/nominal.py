@@ -1,0 +1,132 @@
+"""What the controller believes about the plant: the paper's off-line estimate θ̂(0).
+
+The paper (Experiment section) gives θ̂(0) = [1, 0, 3.4, 20.7, 1.5, 0.164, 0, 8.7e7, 0]
+for θ = [K, Δ1n, 1/J, m·g·l_c/J, B/J, A/J, Δ3n, βe, Δ4n] (θ8 = βe per NOTES §1).
+
+Scaling note (force unit). The paper's force unit is not SI (its K̂ = 1 is inconsistent
+with J = 0.294 kg·m²). Here every force is a torque about the knee in N·m and
+θ̂1 = K̂ is chosen in SI, 45 N·m/rad by default: the plant's interface stiffness is 40 N·m/rad,
+so the controller over-estimates it by 12.5 %. With θ̂1 in SI the high-level numbers of the
+paper (k1 = 20 1/s, ω1 = 1, Γ1 = diag(0, 60)) carry over unchanged: θ̂2' = Γ·z1 with
+z1 in N·m·s and θ2 in N·m, so Γ is in 1/s² whatever the force unit. The low-level scaling
+is described in :mod:`exo_mj.control.motion_loops`.
+
+θ7 = Δ3n and θ9 = Δ4n are not represented: both are zero in θ̂(0) and the reduced-order
+model used for the design lumps them into θe (θ7 vanishes when Eq. 2 is differentiated
+into Eq. 3; θ9 enters θe as −θ3·h·θ9).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+from typing import Any
+
+from exo_mj.params import HYD_RANGES, HydraulicParams, ParameterError, Range, _check
+
+#: Fields copied from :class:`~exo_mj.params.HydraulicParams` by ``from_hydraulics``
+#: (geometry and valve, which the designer knows from data sheets). βe is *not* copied: the
+#: controller's βe is its own belief θ̂8.
+GEOMETRY_FIELDS: tuple[str, ...] = (
+    "moment_arm_m",
+    "area_1_m2",
+    "area_2_m2",
+    "volume_1_m3",
+    "volume_2_m3",
+    "flow_gain_1",
+    "flow_gain_2",
+    "supply_pressure_pa",
+    "return_pressure_pa",
+    "valve_limit",
+)
+
+_THETA_RANGES: dict[str, Range] = {
+    "stiffness_nm_rad": Range(0.0, 1e5, lo_open=True),
+    "delta_1n_nm": Range(-1e5, 1e5),
+    "inv_inertia_1_kg_m2": Range(0.0, 1e4, lo_open=True),
+    "gravity_1_s2": Range(0.0, 1e5),
+    "damping_1_s": Range(0.0, 1e5),
+    "coulomb_1_s2": Range(0.0, 1e5),
+    "bulk_modulus_pa": HYD_RANGES["bulk_modulus_pa"],
+}
+
+
+@dataclass(frozen=True)
+class NominalModel:
+    """The controller's model of the plant: geometry plus the off-line estimate θ̂(0).
+
+    Build it with :meth:`from_hydraulics`. Geometry fields have the meaning and units of the
+    same-named :class:`~exo_mj.params.HydraulicParams` fields.
+    """
+
+    moment_arm_m: float  #: h [m]
+    area_1_m2: float  #: A1 [m²]
+    area_2_m2: float  #: A2 [m²]
+    volume_1_m3: float  #: Vh1, chamber-1 volume at q = 0 [m³]
+    volume_2_m3: float  #: Vh2, chamber-2 volume at q = 0 [m³]
+    flow_gain_1: float  #: kq1 [m³/s per unit u per √Pa]
+    flow_gain_2: float  #: kq2 [m³/s per unit u per √Pa]
+    supply_pressure_pa: float  #: Ps [Pa]
+    return_pressure_pa: float  #: Pr [Pa]
+    valve_limit: float  #: largest |u| [-]
+    stiffness_nm_rad: float = 45.0  #: θ̂1 = K̂ [N·m/rad]; plant 40, so +12.5 % (module doc)
+    delta_1n_nm: float = 0.0  #: θ̂2 = Δ̂1n, constant part of K·q_h + D1 [N·m]; paper: 0
+    inv_inertia_1_kg_m2: float = 3.4  #: θ̂3 = 1/J [1/(kg·m²)]; paper: 3.4
+    gravity_1_s2: float = 20.7  #: θ̂4 = m·g·l_c/J [1/s²]; paper: 20.7
+    damping_1_s: float = 1.5  #: θ̂5 = B/J [1/s]; paper: 1.5 (not used by the reduced-order laws)
+    coulomb_1_s2: float = 0.164  #: θ̂6 = A/J [1/s²]; paper: 0.164 (not used by the reduced-order laws)
+    bulk_modulus_pa: float = 8.7e7  #: θ̂8 = β̂e [Pa]; paper: 8.7e7 (plant: 7e8)
+
+    def __post_init__(self) -> None:
+        _check(self, {**{k: HYD_RANGES[k] for k in GEOMETRY_FIELDS}, **_THETA_RANGES})
+
+    @classmethod
+    def from_hydraulics(cls, hyd: HydraulicParams, **overrides: Any) -> NominalModel:
+        """Geometry from ``hyd`` (see GEOMETRY_FIELDS), θ̂(0) from the paper, then ``overrides``."""
+        valid = {f.name for f in fields(cls)}
+        unknown = sorted(set(overrides) - valid)
+        if unknown:
+            raise ParameterError(
+                f"NominalModel has no field(s) {unknown}; valid fields are {sorted(valid)}"
+            )
+        return cls(**{**{k: getattr(hyd, k) for k in GEOMETRY_FIELDS}, **overrides})
+
+    def chamber_volumes_m3(self, x2_rad: float) -> tuple[float, float]:
+        """V1 = Vh1 − A1·h·x2, V2 = Vh2 + A2·h·x2 (Eq. 1 with the NOTES §1 erratum)."""
+        s = self.moment_arm_m * x2_rad
+        return self.volume_1_m3 - self.area_1_m2 * s, self.volume_2_m3 + self.area_2_m2 * s
+
+    def omega_n_sq_1_s2(self, x2_rad: float) -> float:
+        """D(x2) = θ3·h·θ8·(A1²/V1·h + A2²/V2·h) + θ4·cos x2 [1/s²], the ω_n² of Eq. 4."""
+        v1, v2 = self.chamber_volumes_m3(x2_rad)
+        h = self.moment_arm_m
+        return self.inv_inertia_1_kg_m2 * h * h * self.bulk_modulus_pa * (
+            self.area_1_m2**2 / v1 + self.area_2_m2**2 / v2
+        ) + self.gravity_1_s2 * math.cos(x2_rad)
+
+    def sigma_1_m2(self, x2_rad: float) -> float:
+        """σ(x2) = −θ3·h·θ8 / D(x2) [1/m²] (Eq. 6): velocity per unit load flow Q_L."""
+        return -self.inv_inertia_1_kg_m2 * self.moment_arm_m * self.bulk_modulus_pa / (
+            self.omega_n_sq_1_s2(x2_rad)
+        )
+
+    def phi2_s2(self, x2_rad: float) -> float:
+        """φ2(x2) = 1 / D(x2) [s²] (Eq. 6): velocity per unit lumped disturbance θe."""
+        return 1.0 / self.omega_n_sq_1_s2(x2_rad)
+
+    def valve_gain_m2_s(
+        self, x2_rad: float, p1_pa: float, p2_pa: float, opening_positive: bool, min_dp_pa: float
+    ) -> float:
+        """Q_L per unit u: A1/V1·kq1·√ΔP1 + A2/V2·kq2·√ΔP2 [m²/s] (denominator of Eq. 22).
+
+        Branch by the sign of the opening (NOTES §1): u ≥ 0 gives ΔP1 = Ps − P1,
+        ΔP2 = P2 − Pr; u < 0 gives ΔP1 = P1 − Pr, ΔP2 = Ps − P2. Each ΔP is floored at
+        ``min_dp_pa`` so that a noisy or intensified pressure reading near (or beyond) the
+        orifice's zero cannot make the gain vanish.
+        """
+        ps, pr = self.supply_pressure_pa, self.return_pressure_pa
+        dp1, dp2 = (ps - p1_pa, p2_pa - pr) if opening_positive else (p1_pa - pr, ps - p2_pa)
+        v1, v2 = self.chamber_volumes_m3(x2_rad)
+        return self.area_1_m2 / v1 * self.flow_gain_1 * math.sqrt(
+            max(dp1, min_dp_pa)
+        ) + self.area_2_m2 / v2 * self.flow_gain_2 * math.sqrt(max(dp2, min_dp_pa))

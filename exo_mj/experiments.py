@@ -1,0 +1,119 @@
+"""The paper's test sets Set1–Set4 and the rows of its Table 1, as data.
+
+Set1  low-level tracking only: the paper's point-to-point reference (v_max 0.1 rad/s,
+      a_max 0.3 rad/s²), human detached (interface stiffness 0).
+Set2  FDRC or FARC with C1; the human moves the shank.
+Set3  FARC with C1, C2 or C3.
+Set4  Set3 with the 1.72 kg payload mounted on the shank.
+
+The human intent in Set2–Set4 is a seeded smooth random motion (exo_mj.human.SmoothRandom),
+the same for every row of a table with the same seed, so rows differ only by controller and
+payload.  Speeds are like the paper's Figs. 6 and 9 (a few tenths of a rad/s).
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+
+from .human import PointToPoint, SmoothRandom
+from .params import ParameterError
+
+EXPERIMENTS = ("set1", "set2", "set3", "set4")
+HIGH_LEVEL = ("fdrc", "farc")
+LOW_LEVEL = ("c1", "c2", "c3")
+
+#: Set1 reference (paper): rest-to-rest 0 → 0.5 rad → 0 at v_max 0.1 rad/s, a_max 0.3 rad/s².
+SET1_REFERENCE = PointToPoint(waypoints_rad=(0.0, 0.5), v_max_rad_s=0.1, a_max_rad_s2=0.3, dwell_s=1.0)
+#: Payload of the paper's Set4 [kg].
+SET4_PAYLOAD_KG = 1.72
+DEFAULT_DURATION_S = {"set1": 25.0, "set2": 40.0, "set3": 40.0, "set4": 40.0}
+_DEFAULTS = {  # experiment: (high, low, payload)
+    "set1": (None, "c3", 0.0),
+    "set2": ("farc", "c1", 0.0),
+    "set3": ("farc", "c3", 0.0),
+    "set4": ("farc", "c3", SET4_PAYLOAD_KG),
+}
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """Everything that defines one run (recorded as ``config`` in result.json)."""
+
+    experiment: str
+    high: str | None
+    low: str
+    payload_kg: float | None  #: None = keep the model's payload mass
+    duration_s: float
+    seed: int
+    human: dict = field(default_factory=dict)  #: human-motion description (kind + parameters)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def configure(
+    experiment: str,
+    *,
+    high: str | None = None,
+    low: str | None = None,
+    payload_kg: float | None = None,
+    duration_s: float | None = None,
+    seed: int = 0,
+) -> ExperimentConfig:
+    """Fill the paper's defaults for an experiment and check the choices.
+
+    Payload: Set4 mounts 1.72 kg unless ``payload_kg`` says otherwise; the other sets keep
+    the model's own payload mass unless ``payload_kg`` is given.
+    """
+    if experiment not in EXPERIMENTS:
+        raise ParameterError(f"unknown experiment {experiment!r}; valid: {', '.join(EXPERIMENTS)}")
+    d_high, d_low, d_payload = _DEFAULTS[experiment]
+    if experiment == "set1" and high is not None:
+        raise ParameterError("set1 tests the low-level loop alone; it takes no --high controller")
+    high = d_high if high is None and experiment != "set1" else high
+    low = d_low if low is None else low
+    if high is not None and high not in HIGH_LEVEL:
+        raise ParameterError(f"unknown high-level controller {high!r}; valid: {', '.join(HIGH_LEVEL)}")
+    if low not in LOW_LEVEL:
+        raise ParameterError(f"unknown low-level controller {low!r}; valid: {', '.join(LOW_LEVEL)}")
+    if payload_kg is None and experiment == "set4":
+        payload_kg = d_payload
+    if payload_kg is not None and not payload_kg >= 0:
+        raise ParameterError(f"payload {payload_kg!r} kg is invalid; it must be >= 0 kg")
+    duration = DEFAULT_DURATION_S[experiment] if duration_s is None else float(duration_s)
+    if not duration > 0:
+        raise ParameterError(f"duration {duration_s!r} s is invalid; it must be > 0 s")
+    if experiment == "set1":
+        human = {"kind": "hold", "note": "human detached (interface stiffness 0)", "reference": SET1_REFERENCE.describe()}
+    else:
+        human = human_motion(seed, duration).describe()
+    return ExperimentConfig(experiment, high, low, payload_kg, duration, int(seed), human)
+
+
+def human_motion(seed: int, duration_s: float) -> SmoothRandom:
+    """The human intent of Set2–Set4: 0.25 rad/s rms, 0.4 Hz band, around 0.4 rad."""
+    return SmoothRandom(seed=seed, duration_s=duration_s)
+
+
+@dataclass(frozen=True)
+class Table1Row:
+    """One row of the paper's Table 1 with the paper's normalised interaction force."""
+
+    key: str
+    experiment: str
+    high: str
+    low: str
+    payload_kg: float
+    paper_nrms: float
+
+
+#: Paper, Table 1 ("normalized average interaction force").
+TABLE1 = (
+    Table1Row("set2_fdrc_c1", "set2", "fdrc", "c1", 0.0, 0.1954),
+    Table1Row("set2_farc_c1", "set2", "farc", "c1", 0.0, 0.1370),
+    Table1Row("set3_farc_c2", "set3", "farc", "c2", 0.0, 0.1345),
+    Table1Row("set3_farc_c3", "set3", "farc", "c3", 0.0, 0.1231),
+    Table1Row("set4_farc_c1", "set4", "farc", "c1", SET4_PAYLOAD_KG, 0.1381),
+    Table1Row("set4_farc_c2", "set4", "farc", "c2", SET4_PAYLOAD_KG, 0.1261),
+    Table1Row("set4_farc_c3", "set4", "farc", "c3", SET4_PAYLOAD_KG, 0.1253),
+)
