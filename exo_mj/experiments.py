@@ -91,7 +91,7 @@ def configure(
 
 
 def human_motion(seed: int, duration_s: float) -> SmoothRandom:
-    """The human intent of Set2–Set4: 0.25 rad/s rms, 0.4 Hz band, around 0.4 rad."""
+    """The human intent of Set2–Set4: 0.15 rad/s rms, 0.4 Hz band, around 0.4 rad."""
     return SmoothRandom(seed=seed, duration_s=duration_s)
 
 

@@ -157,7 +157,7 @@ class SmoothRandom:
 
     seed: int = 0
     duration_s: float = 30.0
-    rms_speed_rad_s: float = 0.25
+    rms_speed_rad_s: float = 0.15
     bandwidth_hz: float = 0.4
     center_rad: float = 0.4
     max_amplitude_rad: float = 0.55
