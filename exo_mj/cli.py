@@ -22,6 +22,13 @@ from .experiments import EXPERIMENTS, HIGH_LEVEL, LOW_LEVEL
 EXIT_CODES = {"completed": 0, "failed": 1, "interrupted": 130}
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse with a one-line error message (no usage dump) and exit code 2."""
+
+    def error(self, message: str):  # type: ignore[override]
+        self.exit(2, f"{self.prog}: error: {message} (see {self.prog.split()[0]} --help)\n")
+
+
 def _add_model(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", type=Path, default=None, help="MJCF file (default: the embedded models/knee_exo.xml)")
 
@@ -35,8 +42,8 @@ def _add_rerun(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="exo-mj", description=__doc__.split("\n\n")[0])
-    sub = ap.add_subparsers(dest="command", required=True)
+    ap = _Parser(prog="exo-mj", description=__doc__.split("\n\n")[0])
+    sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
     run = sub.add_parser("run", help="simulate one experiment (Set1–Set4)")
     run.add_argument("--experiment", required=True, choices=EXPERIMENTS)
@@ -129,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
                 args.json.write_text(json.dumps(out, indent=2, sort_keys=True))
             return 0
     except (ModelError, ParameterError, OutputError) as exc:
-        print(f"exo-mj: error: {exc}", file=sys.stderr)
+        print(f"exo-mj: error: {' '.join(str(exc).split())}", file=sys.stderr)  # one line
         return 2
     except KeyboardInterrupt:
         print("exo-mj: interrupted", file=sys.stderr)

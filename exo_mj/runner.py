@@ -233,17 +233,24 @@ def run_replay(
     sensors: SensorParams = SensorParams(),
     seed: int = 0,
 ) -> dict[str, Any]:
-    """Open-loop run driven by a valve CSV; the human holds the initial posture (q = 0)."""
+    """Open-loop run driven by a valve CSV.
+
+    Knee and human start at the angles of keyframe ``home`` (edit it to start elsewhere) and
+    the human holds that posture; the pressures start at the static holding values.
+    """
     out = prepare_out_dir(out_dir)
     replay = ValveReplay.from_csv(valve_csv)
     duration = float(replay.t_s[-1]) + sensors.sample_time_s if duration_s is None else float(duration_s)
     if not (math.isfinite(duration) and duration > 0):
         raise ParameterError(f"duration {duration_s!r} s is invalid; it must be > 0 s")
     km = load_model(model_path)
-    res = simulate(km, replay, Hold(0.0), duration_s=duration, sensors=sensors, seed=seed)
+    key_qpos = km.model.key_qpos[km.key_home]
+    q0, qh0 = float(key_qpos[km.knee_qpos]), float(key_qpos[km.human_qpos])
+    res = simulate(km, replay, Hold(qh0), duration_s=duration, sensors=sensors, seed=seed, q0_rad=q0)
     return write_outputs(
         command="replay",
-        config={"valve": str(valve_csv), "duration_s": duration, "seed": seed, "sensors": sensors.__dict__.copy()},
+        config={"valve": str(valve_csv), "duration_s": duration, "seed": seed, "q0_rad": q0, "qh0_rad": qh0,
+                "sensors": sensors.__dict__.copy()},  # fmt: skip
         km=km,
         controller_config=replay.config_dict(),
         res=res,

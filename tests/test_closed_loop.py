@@ -1,0 +1,108 @@
+"""The cascade on the full-order MuJoCo plant (issue: controllers on the full plant)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from exo_mj.control import make_controller
+from exo_mj.experiments import SET1_REFERENCE, human_motion
+from exo_mj.human import Hold
+from exo_mj.metrics import run_metrics
+from exo_mj.model import load_model
+from exo_mj.runner import set1_reference
+from exo_mj.sim import simulate
+
+# One full Set1 cycle: 0 → 0.5 rad → 0 with 1 s dwells (12.7 s).
+SET1_CYCLE_S = 12.7
+
+
+@pytest.fixture(scope="module")
+def set1_runs():
+    km = load_model(interface_stiffness_nm_rad=0.0)
+    out = {}
+    for low in ("c1", "c2", "c3"):
+        ctrl = make_controller(None, low, km.hyd, reference=set1_reference)
+        res = simulate(km, ctrl, Hold(0.0), duration_s=SET1_CYCLE_S, record_poses=False)
+        assert res.status == "completed", res.message
+        out[low] = run_metrics(res.trajectory, km.hyd.valve_limit)
+    return out
+
+
+@pytest.mark.parametrize("low", ["c1", "c2", "c3"])
+def test_set1_tracking_is_bounded_and_small(set1_runs, low):
+    """Set1 (v_max 0.1 rad/s, a_max 0.3 rad/s²): every loop tracks with rms error < 1e-2 rad
+    and max error < 3e-2 rad (≈ 20 encoder counts of 1.53 mrad), without saturating.
+
+    The bound is the size the paper's Fig. 3 shows for its worst (PID) loop; the leakage of
+    the plant (a load-dependent velocity disturbance C1/C2 cannot remove) sets C1's error.
+    """
+    m = set1_runs[low]
+    assert m["track_err_rms_rad"] < 1e-2
+    assert m["track_err_max_rad"] < 3e-2
+    assert m["valve_saturated_fraction"] == 0.0
+
+
+def test_set1_adaptation_beats_deterministic_robust(set1_runs):
+    """C3 removes the constant part of the lumped disturbance that C2 leaves: its rms error
+    must be at least 3× smaller (measured ≈ 7×)."""
+    assert set1_runs["c3"]["track_err_rms_rad"] * 3 < set1_runs["c2"]["track_err_rms_rad"]
+
+
+def test_set1_reference_matches_paper_limits():
+    """The point-to-point reference respects v_max = 0.1 rad/s and a_max = 0.3 rad/s² (paper)
+    and reaches both waypoints (to 1e-12 rad)."""
+    t = np.arange(0.0, SET1_CYCLE_S, 1e-3)
+    q, v = SET1_REFERENCE(t)
+    assert np.max(np.abs(v)) == pytest.approx(0.1, abs=1e-12)
+    assert np.max(np.abs(np.diff(v) / 1e-3)) <= 0.3 + 1e-9
+    assert q.max() == pytest.approx(0.5, abs=1e-12) and q.min() == pytest.approx(0.0, abs=1e-12)
+
+
+@pytest.fixture(scope="module")
+def set2_runs():
+    km = load_model()
+    human = human_motion(0, 15.0)
+    out = {}
+    for high in ("fdrc", "farc"):
+        res = simulate(km, make_controller(high, "c1", km.hyd), human, duration_s=15.0, record_poses=False)
+        assert res.status == "completed", res.message
+        out[high] = (res.trajectory, run_metrics(res.trajectory, km.hyd.valve_limit))
+    return out
+
+
+@pytest.mark.parametrize("high", ["fdrc", "farc"])
+def test_force_loops_follow_the_human(set2_runs, high):
+    """The exoskeleton follows the moving human (q_h spans ≈ 0.6 rad): |q − q_h| stays below
+    0.05 rad, i.e. the interaction torque below K·0.05 = 2 N·m, and the valve never saturates."""
+    traj, m = set2_runs[high]
+    assert np.ptp(traj["qh_rad"]) > 0.3
+    assert np.max(np.abs(traj["q_rad"] - traj["qh_rad"])) < 0.05
+    assert m["f_hm_max_abs"] < 2.0
+    assert m["valve_saturated_fraction"] == 0.0
+
+
+def test_farc_reduces_interaction_force(set2_runs):
+    """Paper, Set2: FARC achieves a smaller normalised interaction force than FDRC.  Its θ̂2
+    adaptation adds a second integrator, so a ramp of q_h leaves no steady force; require a
+    reduction of at least 20 % (paper: 30 %; measured ≈ 35 %)."""
+    assert set2_runs["farc"][1]["f_hm_nrms"] < 0.8 * set2_runs["fdrc"][1]["f_hm_nrms"]
+
+
+def test_fdrc_steady_ramp_force_matches_analysis():
+    """Analytic limit of FDRC: on a ramp q_h = v·t the loop settles where ẋ2d = v, and with
+    α1 = θ̂2/θ̂1 + k1·z1/θ̂1min that needs F_hm = θ̂1min·v/k1 (whatever K is).  Tolerance 3 %:
+    the force sensor noise (0.05 N·m, integrated in x1) and encoder quantisation remain."""
+    km = load_model()
+    v = 0.1
+
+    class Ramp:
+        def __call__(self, t):
+            t = np.asarray(t, dtype=float)
+            return 0.1 + v * t, np.full_like(t, v)
+
+    ctrl = make_controller("fdrc", "c1", km.hyd)
+    tr = simulate(km, ctrl, Ramp(), duration_s=8.0, record_poses=False).trajectory
+    late = tr["t_s"] > 5.0
+    expected = ctrl.force_loop.theta1_min_nm_rad * v / ctrl.force_loop.k1_per_s
+    assert np.mean(tr["f_hm"][late]) == pytest.approx(expected, rel=0.03)
