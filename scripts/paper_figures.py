@@ -149,15 +149,15 @@ def make_figures(out: Path, results: dict[str, dict]) -> list[Path]:
     fig, (ax1, ax2) = _axes("Fig. 7 — FARC estimate θ̂2 and human intent α1, Set2 (FARC+C1)", "", nrows=2,
                             size_in=(SIZE_IN[0], 5.2))  # fmt: skip
     d = ts["set2_farc_c1"]
-    ax1.plot(d["t_s"], d["ctrl_theta_hat_2"], lw=1.2, color="C0", label="θ̂2 (lumped interface error Δ̂1n)")
+    ax1.plot(d["t_s"], d["ctrl_theta_hat_2"], lw=1.2, color="C0", label="θ̂2, estimate of the lumped term θ2 = K·q_h + D1 (Eq. 7); θ̂1 = K̂ fixed")
     ax1.axhline(0.0, color="k", lw=0.6)
     ax1.set_ylabel("θ̂2 [N·m]")
-    ax1.legend(fontsize=8, loc="best")
+    ax1.legend(fontsize=8, loc="lower center")
     ax2.plot(d["t_s"], d["qh_rad"], lw=1.6, color="0.6", label="q_h, actual human intent")
     ax2.plot(d["t_s"], d["ctrl_alpha1"], lw=0.9, color="C1", label="α1, from the high-level controller")
     ax2.plot(d["t_s"], d["q_rad"], lw=0.8, color="C0", ls="--", label="q, joint angle")
     ax2.set_ylabel("angle [rad]")
-    ax2.legend(fontsize=8, loc="best")
+    _legend_below(fig, ax2)
     paths.append(_save(fig, out / "fig7_set2_farc_estimate.png"))
 
     # Figs. 8 and 9: interaction force and joint velocity, Set4 (1.72 kg payload).

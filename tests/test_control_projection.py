@@ -32,7 +32,7 @@ def test_projection_keeps_estimates_within_bounds():
     hits = 0
     for _ in range(5000):
         rate = rng.normal(0.0, 30.0, n) * (hi - lo)
-        theta = projected_update(theta, rate, lo, hi, 0.01)
+        theta = np.array([projected_update(*x, 0.01) for x in zip(theta, rate, lo, hi)])
         assert np.all(lo <= theta) and np.all(theta <= hi)
         hits += int(np.sum((theta == lo) | (theta == hi)))
     assert hits > 1000

@@ -158,11 +158,13 @@ class ForceLoop:
             k1s += h1 * h1 / (4.0 * self.eps1_n2m2s)
         alpha1 = alpha1a + k1s * z1 / self.theta1_min_nm_rad
         tau1 = (self.omega1 * phi1[0] * z1, self.omega1 * z1)
-        theta_next = projected_update(
-            state.theta_hat, (g_a * tau1[0], g_b * tau1[1]), self._lo, self._hi, self.sample_time_s
+        ts, lo, hi = self.sample_time_s, self._lo, self._hi
+        theta_next = (
+            projected_update(th1, g_a * tau1[0], float(lo[0]), float(hi[0]), ts),
+            projected_update(th2, g_b * tau1[1], float(lo[1]), float(hi[1]), ts),
         )
         return (
-            ForceLoopState(x1, (float(theta_next[0]), float(theta_next[1]))),
+            ForceLoopState(x1, theta_next),
             ForceLoopOutput(x1, z1, alpha1, th1, th2),
         )
 

@@ -209,7 +209,7 @@ class ARCMotionLoop:
         u_raw = alpha2 / gain
         if abs(u_raw) <= m.valve_limit:
             rate = self.gamma2_per_s6 * self.omega2 * phi2 * z2
-            state = ARCState(float(projected_update(th_e, rate, -th_max, th_max, self.sample_time_s)))
+            state = ARCState(projected_update(th_e, rate, -th_max, th_max, self.sample_time_s))
         return state, MotionOutput(z2, th_e, u_raw, _saturate(u_raw, m.valve_limit))
 
     def config_dict(self) -> dict[str, Any]:
