@@ -189,9 +189,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-plots", action="store_true", help="only the runs and recordings, no PNGs")
     ap.add_argument("--workers", type=int, default=None, help="parallel processes (default: CPU count)")
     args = ap.parse_args(argv)
-    workers = args.workers or os.cpu_count() or 1
-    if workers < 1:
+    if args.workers is not None and args.workers < 1:
         ap.error(f"--workers {args.workers} must be >= 1")
+    workers = args.workers or os.cpu_count() or 1
     plt_ok = True
     if not args.no_plots:
         try:
