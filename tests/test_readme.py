@@ -1,0 +1,17 @@
+"""The README's Python example runs as written (documentation that cannot rot silently)."""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+README = Path(__file__).resolve().parents[1] / "README.md"
+
+
+def test_readme_python_example_runs(capsys):
+    blocks = re.findall(r"```python\n(.*?)```", README.read_text(), flags=re.S)
+    assert blocks, "README has no python example"
+    for code in blocks:
+        exec(compile(code, str(README), "exec"), {"__name__": "readme_example"})
+    printed = capsys.readouterr().out.split()
+    assert printed[0] == "completed" and float(printed[1]) > 0
