@@ -4,6 +4,7 @@
     exo-mj table1  --out DIR [--workers N]
     exo-mj replay  --valve FILE.csv --out DIR
     exo-mj bench   [--json PATH]
+    exo-mj sweep   CONFIG.toml --out DIR [--workers N] [--scheduler ADDRESS]
 
 Bad input ends with one line ``exo-mj: error: …`` on stderr and exit code 2; a failed
 (diverged) run exits 1 and an interrupted one 130, both after writing their partial outputs.
@@ -70,6 +71,14 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", type=Path, required=True)
     _add_rerun(rp)
 
+    sw = sub.add_parser("sweep", help="grid or random parameter sweep into a resumable DIR/results.csv")
+    sw.add_argument("config", type=Path, metavar="CONFIG.toml", help="sweep description (see examples/README.md)")
+    _add_model(sw)
+    sw.add_argument("--out", type=Path, required=True, help="output directory; run again to resume")
+    sw.add_argument("--workers", type=int, default=None, help="local processes (default: CPU count)")
+    sw.add_argument("--scheduler", metavar="ADDRESS", default=None,
+                    help="run on Dask: scheduler address (tcp://host:8786) or scheduler file; pip install -e .[dask]")
+
     bn = sub.add_parser("bench", help="measure µs per physics step: raw MuJoCo vs plant vs closed loop")
     _add_model(bn)
     bn.add_argument("--seconds", type=float, default=5.0, help="simulated seconds per measurement")
@@ -126,6 +135,13 @@ def main(argv: list[str] | None = None) -> int:
                                workers=args.workers)  # fmt: skip
             print((Path(args.out) / "table1.md").read_text())
             return 0 if all(r["status"] == "completed" for r in table["rows"]) else 1
+        if args.command == "sweep":
+            from .sweep import load_sweep, run_sweep
+
+            res = run_sweep(load_sweep(args.config), args.out, model_path=args.model, workers=args.workers,
+                            scheduler=args.scheduler)  # fmt: skip
+            print(res.summary())
+            return res.exit_code
         if args.command == "bench":
             from .bench import run_bench
 

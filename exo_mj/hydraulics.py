@@ -2,9 +2,10 @@
 
 The equations (paper Eq. 1 with the errata of NOTES §1):
 
-    V1/βe · Ṗ1 =  A1·h·q̇ + Q1 − QL,        V1 = Vh1 − A1·h·q
-    V2/βe · Ṗ2 = −A2·h·q̇ − Q2 + QL,        V2 = Vh2 + A2·h·q
-    QL = Cl·(P1 − P2)                        internal leakage, chamber 1 → 2
+    V1/βe · Ṗ1 =  A1·h·q̇ + Q1 − QL + QN1,  V1 = Vh1 − A1·h·q
+    V2/βe · Ṗ2 = −A2·h·q̇ − Q2 + QL + QN2,  V2 = Vh2 + A2·h·q
+    QL = Cl·(P1 − P2)                        internal (cross-piston) leakage, chamber 1 → 2
+    QNi = Cn·(Ps − Pi) − Cn·(Pi − Pr)        valve null leakage into chamber i (P→i, i→T)
     x_v ≥ 0:  Q1 = kq1·x_v·g(Ps − P1),  Q2 = kq2·x_v·g(P2 − Pr)
     x_v < 0:  Q1 = kq1·x_v·g(P1 − Pr),  Q2 = kq2·x_v·g(Ps − P2)
     τ_cyl = −h·(A1·P1 − A2·P2)
@@ -18,6 +19,13 @@ chamber is intensified above Ps.  With a laminar region Δp_lam > 0 it is smooth
 which is C∞, equals Δp/√Δp_lam near 0 (laminar, finite dQ/dP) and → sign(Δp)·√|Δp| for
 |Δp| ≫ Δp_lam (turbulent).
 
+Null leakage.  A real servo valve leaks across its metering lands (radial clearance, lap);
+modelled as a constant laminar conductance Cn on each of the four edges, it holds both
+chambers near (Ps + Pr)/2 when the spool is centred, and its flow-pressure coefficient 2·Cn
+damps the oil-column mode, which a zero-lap valve with no leakage leaves almost undamped
+(NOTES §2).  Unlike cross-piston leakage it does not let a held load sink, and it keeps the
+meter-in chamber pressurised when the load overruns (no cavitation in fast flexion).
+
 Time stepping (one physics step of length dt, MuJoCo Euler):
   1. spool: backward Euler, x_v⁺ = (x_v + dt·ω_v·sat(u)) / (1 + dt·ω_v);
   2. pressures: one linearly-implicit (Rosenbrock–Euler) step of Eq. 1 at fixed q, q̇ and x_v⁺,
@@ -29,14 +37,22 @@ The plugin writes act_dot = (state⁺ − state)/dt, so MuJoCo's own explicit up
 lands exactly on the implicit step; the pressures therefore live in MuJoCo's state (keyframes,
 ``mj_getState``/``mj_setState``).
 
-This module is the single source of truth for the hydraulic equations: the MuJoCo plugin,
-the stiff scipy reference (:func:`eq1_rhs`) and the tests all call these functions.
+Single source of truth.  The equations live once, in the ``*_kernel`` functions below.  They
+are plain Python on floats and take the parameters as a *parameter vector* ``prm`` (the
+:class:`HydraulicParams` fields in declaration order, indexed by the ``I_*`` constants; see
+:func:`param_vector`), so that the very same function objects can be compiled by numba
+(:mod:`exo_mj.fastpath`).  The Python plugin, the native plugin, the stiff scipy reference
+(:func:`eq1_rhs`) and the tests all call these kernels; the dataclass-taking functions
+(:func:`pressure_step`, :func:`cylinder_torque_nm`, ...) are one-line conveniences around them.
+Importing this module never imports numba; :func:`make_plugin` picks the plugin.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import math
-from dataclasses import dataclass
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
 
 import mujoco
 import numpy as np
@@ -45,7 +61,62 @@ from .params import HydraulicParams
 
 _TWO_OVER_PI = 2.0 / math.pi
 
+# -- parameter vector -------------------------------------------------------------------------
+# Index of each HydraulicParams field in the parameter vector (declaration order; checked at
+# import below).  Kernels read prm[I_...]: a tuple of floats on the Python path, a float64
+# array on the compiled path.
+I_SUPPLY_PRESSURE_PA = 0
+I_RETURN_PRESSURE_PA = 1
+I_AREA_1_M2 = 2
+I_AREA_2_M2 = 3
+I_VOLUME_1_M3 = 4
+I_VOLUME_2_M3 = 5
+I_BULK_MODULUS_PA = 6
+I_MOMENT_ARM_M = 7
+I_FLOW_GAIN_1 = 8
+I_FLOW_GAIN_2 = 9
+I_LEAKAGE_M3_S_PA = 10
+I_LAMINAR_DP_PA = 11
+I_SPOOL_BANDWIDTH_RAD_S = 12
+I_VALVE_LIMIT = 13
+I_CAVITATION_PA = 14
+I_MAX_PRESSURE_PA = 15
+I_COULOMB_NM = 16
+I_COULOMB_SLOPE_S_RAD = 17
+I_NULL_LEAKAGE_M3_S_PA = 18
+N_PARAMS = 19
 
+ParamVector = Sequence[float]
+
+PARAM_FIELDS: tuple[str, ...] = tuple(f.name for f in fields(HydraulicParams))
+for _i, _name in enumerate(PARAM_FIELDS):
+    if globals().get(f"I_{_name.upper()}") != _i:
+        raise ImportError(f"hydraulics.I_{_name.upper()} must be {_i} (HydraulicParams field order changed)")
+if len(PARAM_FIELDS) != N_PARAMS:
+    raise ImportError(f"hydraulics.N_PARAMS = {N_PARAMS} but HydraulicParams has {len(PARAM_FIELDS)} fields")
+del _i, _name
+
+
+_VECTORS: dict[int, tuple[HydraulicParams, tuple[float, ...]]] = {}
+
+
+def param_vector(hp: HydraulicParams) -> tuple[float, ...]:
+    """The parameter vector of ``hp``: its fields as floats, in the order of the ``I_*`` indices.
+
+    Memoised by identity (hashing the 18-field record would cost more than the equations);
+    an entry keeps its record alive, so an id is never reused while it is cached.
+    """
+    hit = _VECTORS.get(id(hp))
+    if hit is not None and hit[0] is hp:
+        return hit[1]
+    vec = tuple(float(getattr(hp, name)) for name in PARAM_FIELDS)
+    if len(_VECTORS) >= 64:
+        _VECTORS.clear()
+    _VECTORS[id(hp)] = (hp, vec)
+    return vec
+
+
+# -- kernels: the equations, on floats ---------------------------------------------------------
 def orifice_root(dp_pa: float, laminar_dp_pa: float) -> tuple[float, float]:
     """g(Δp) and dg/dΔp of the signed orifice root [√Pa, 1/√Pa] (see module docstring)."""
     if laminar_dp_pa > 0.0:
@@ -59,46 +130,143 @@ def orifice_root(dp_pa: float, laminar_dp_pa: float) -> tuple[float, float]:
     return math.copysign(root, dp_pa), 0.5 / math.sqrt(max(a, 1.0))
 
 
-def valve_flows(xv: float, p1_pa: float, p2_pa: float, hp: HydraulicParams) -> tuple[float, float, float, float]:
+def chamber_volumes_kernel(q_rad: float, prm: ParamVector) -> tuple[float, float]:
+    """V1 = Vh1 − A1·h·q, V2 = Vh2 + A2·h·q [m³] (Eq. 1 with the NOTES §1 erratum)."""
+    s = prm[I_MOMENT_ARM_M] * q_rad
+    return prm[I_VOLUME_1_M3] - prm[I_AREA_1_M2] * s, prm[I_VOLUME_2_M3] + prm[I_AREA_2_M2] * s
+
+
+def valve_flows_kernel(xv: float, p1_pa: float, p2_pa: float, prm: ParamVector) -> tuple[float, float, float, float]:
     """Q1, Q2 [m³/s] (Eq. 1, signed root) and their slopes ∂Q1/∂P1, ∂Q2/∂P2 [m³/(s·Pa)]."""
-    lam = hp.laminar_dp_pa
+    lam = prm[I_LAMINAR_DP_PA]
+    k1 = prm[I_FLOW_GAIN_1] * xv
+    k2 = prm[I_FLOW_GAIN_2] * xv
     if xv >= 0.0:
-        g1, dg1 = orifice_root(hp.supply_pressure_pa - p1_pa, lam)
-        g2, dg2 = orifice_root(p2_pa - hp.return_pressure_pa, lam)
-        k1 = hp.flow_gain_1 * xv
-        k2 = hp.flow_gain_2 * xv
+        g1, dg1 = orifice_root(prm[I_SUPPLY_PRESSURE_PA] - p1_pa, lam)
+        g2, dg2 = orifice_root(p2_pa - prm[I_RETURN_PRESSURE_PA], lam)
         return k1 * g1, k2 * g2, -k1 * dg1, k2 * dg2
-    g1, dg1 = orifice_root(p1_pa - hp.return_pressure_pa, lam)
-    g2, dg2 = orifice_root(hp.supply_pressure_pa - p2_pa, lam)
-    k1 = hp.flow_gain_1 * xv
-    k2 = hp.flow_gain_2 * xv
+    g1, dg1 = orifice_root(p1_pa - prm[I_RETURN_PRESSURE_PA], lam)
+    g2, dg2 = orifice_root(prm[I_SUPPLY_PRESSURE_PA] - p2_pa, lam)
     return k1 * g1, k2 * g2, k1 * dg1, -k2 * dg2
+
+
+def null_leakage_kernel(p1_pa: float, p2_pa: float, prm: ParamVector) -> tuple[float, float]:
+    """Null-leakage inflows QN1, QN2 [m³/s]: Cn·(Ps − Pi) − Cn·(Pi − Pr) = Cn·(Ps + Pr − 2·Pi)."""
+    cn = prm[I_NULL_LEAKAGE_M3_S_PA]
+    s = prm[I_SUPPLY_PRESSURE_PA] + prm[I_RETURN_PRESSURE_PA]
+    return cn * (s - 2.0 * p1_pa), cn * (s - 2.0 * p2_pa)
+
+
+def pressure_rates_kernel(
+    q_rad: float, qdot_rad_s: float, xv: float, p1_pa: float, p2_pa: float, prm: ParamVector
+) -> tuple[float, float]:
+    """Ṗ1, Ṗ2 [Pa/s] of Eq. 1, including internal leakage."""
+    v1, v2 = chamber_volumes_kernel(q_rad, prm)
+    q1, q2, _, _ = valve_flows_kernel(xv, p1_pa, p2_pa, prm)
+    ql = prm[I_LEAKAGE_M3_S_PA] * (p1_pa - p2_pa)
+    n1, n2 = null_leakage_kernel(p1_pa, p2_pa, prm)
+    be = prm[I_BULK_MODULUS_PA]
+    sh = prm[I_MOMENT_ARM_M] * qdot_rad_s
+    return (
+        be / v1 * (prm[I_AREA_1_M2] * sh + q1 - ql + n1),
+        be / v2 * (-prm[I_AREA_2_M2] * sh - q2 + ql + n2),
+    )
+
+
+def spool_step_kernel(xv: float, u: float, dt_s: float, prm: ParamVector) -> float:
+    """x_v after one backward-Euler step of ẋ_v = ω_v(sat(u) − x_v); sat(u) for an ideal valve."""
+    lim = prm[I_VALVE_LIMIT]
+    u_sat = lim if u > lim else (-lim if u < -lim else u)
+    w = prm[I_SPOOL_BANDWIDTH_RAD_S]
+    if w <= 0.0:
+        return u_sat
+    a = dt_s * w
+    return (xv + a * u_sat) / (1.0 + a)
+
+
+def pressure_step_kernel(
+    q_rad: float, qdot_rad_s: float, xv: float, p1_pa: float, p2_pa: float, dt_s: float, prm: ParamVector
+) -> tuple[float, float]:
+    """P1⁺, P2⁺ after one linearly-implicit Euler step of Eq. 1, clamped at the cavitation floor."""
+    v1, v2 = chamber_volumes_kernel(q_rad, prm)
+    q1, q2, dq1, dq2 = valve_flows_kernel(xv, p1_pa, p2_pa, prm)
+    cl = prm[I_LEAKAGE_M3_S_PA]
+    ql = cl * (p1_pa - p2_pa)
+    n1, n2 = null_leakage_kernel(p1_pa, p2_pa, prm)
+    dn = 2.0 * prm[I_NULL_LEAKAGE_M3_S_PA]  # −∂QNi/∂Pi
+    c1 = prm[I_BULK_MODULUS_PA] / v1
+    c2 = prm[I_BULK_MODULUS_PA] / v2
+    sh = prm[I_MOMENT_ARM_M] * qdot_rad_s
+    f1 = c1 * (prm[I_AREA_1_M2] * sh + q1 - ql + n1)
+    f2 = c2 * (-prm[I_AREA_2_M2] * sh - q2 + ql + n2)
+    # (I − dt·J) ΔP = dt·f with J = ∂f/∂P (2×2, closed-form solve).
+    a11 = 1.0 - dt_s * c1 * (dq1 - cl - dn)
+    a12 = -dt_s * c1 * cl
+    a21 = -dt_s * c2 * cl
+    a22 = 1.0 - dt_s * c2 * (-dq2 - cl - dn)
+    det = a11 * a22 - a12 * a21
+    b1 = dt_s * f1
+    b2 = dt_s * f2
+    floor = prm[I_CAVITATION_PA]
+    p1n = p1_pa + (b1 * a22 - a12 * b2) / det
+    p2n = p2_pa + (a11 * b2 - a21 * b1) / det
+    return (p1n if p1n > floor else floor), (p2n if p2n > floor else floor)
+
+
+def cylinder_torque_kernel(p1_pa: float, p2_pa: float, prm: ParamVector) -> float:
+    """τ = −h·(A1·P1 − A2·P2) [N·m] on the knee (Eq. 1)."""
+    return -prm[I_MOMENT_ARM_M] * (prm[I_AREA_1_M2] * p1_pa - prm[I_AREA_2_M2] * p2_pa)
+
+
+def friction_torque_kernel(qdot_rad_s: float, prm: ParamVector) -> float:
+    """−A·S(q̇), S(q̇) = (2/π)·atan(c·q̇) [N·m] (Eq. 1; c = 900 s/rad in the paper)."""
+    return -prm[I_COULOMB_NM] * _TWO_OVER_PI * math.atan(prm[I_COULOMB_SLOPE_S_RAD] * qdot_rad_s)
+
+
+def actuator_update_kernel(
+    q_rad: float, qdot_rad_s: float, u: float, p1_pa: float, p2_pa: float, xv: float, dt_s: float, prm: ParamVector
+) -> tuple[float, float, float, float]:
+    """One physics step of the actuator: (Ṗ1, Ṗ2, ẋ_v) as MuJoCo's act_dot, and τ_cyl(P⁺).
+
+    Steps 1-3 of the module docstring; the rates are (state⁺ − state)/dt, so MuJoCo's Euler
+    update of ``d.act`` lands on the implicit step.  Both plugins call exactly this.
+    """
+    xv_new = spool_step_kernel(xv, u, dt_s, prm)
+    p1n, p2n = pressure_step_kernel(q_rad, qdot_rad_s, xv_new, p1_pa, p2_pa, dt_s, prm)
+    return (p1n - p1_pa) / dt_s, (p2n - p2_pa) / dt_s, (xv_new - xv) / dt_s, cylinder_torque_kernel(p1n, p2n, prm)
+
+
+#: The kernels, innermost first: what exo_mj.fastpath compiles.
+KERNELS = (
+    orifice_root,
+    chamber_volumes_kernel,
+    valve_flows_kernel,
+    null_leakage_kernel,
+    pressure_rates_kernel,
+    spool_step_kernel,
+    pressure_step_kernel,
+    cylinder_torque_kernel,
+    friction_torque_kernel,
+    actuator_update_kernel,
+)
+
+
+# -- the same equations on a HydraulicParams record ------------------------------------------
+def valve_flows(xv: float, p1_pa: float, p2_pa: float, hp: HydraulicParams) -> tuple[float, float, float, float]:
+    """:func:`valve_flows_kernel` on a parameter record."""
+    return valve_flows_kernel(xv, p1_pa, p2_pa, param_vector(hp))
 
 
 def pressure_rates(
     q_rad: float, qdot_rad_s: float, xv: float, p1_pa: float, p2_pa: float, hp: HydraulicParams
 ) -> tuple[float, float]:
-    """Ṗ1, Ṗ2 [Pa/s] of Eq. 1, including internal leakage."""
-    v1, v2 = hp.chamber_volumes_m3(q_rad)
-    q1, q2, _, _ = valve_flows(xv, p1_pa, p2_pa, hp)
-    ql = hp.leakage_m3_s_pa * (p1_pa - p2_pa)
-    be = hp.bulk_modulus_pa
-    sh = hp.moment_arm_m * qdot_rad_s
-    return (
-        be / v1 * (hp.area_1_m2 * sh + q1 - ql),
-        be / v2 * (-hp.area_2_m2 * sh - q2 + ql),
-    )
+    """:func:`pressure_rates_kernel` on a parameter record."""
+    return pressure_rates_kernel(q_rad, qdot_rad_s, xv, p1_pa, p2_pa, param_vector(hp))
 
 
 def spool_step(xv: float, u: float, dt_s: float, hp: HydraulicParams) -> float:
-    """x_v after one backward-Euler step of ẋ_v = ω_v(sat(u) − x_v); sat(u) for an ideal valve."""
-    lim = hp.valve_limit
-    u_sat = lim if u > lim else (-lim if u < -lim else u)
-    w = hp.spool_bandwidth_rad_s
-    if w <= 0.0:
-        return u_sat
-    a = dt_s * w
-    return (xv + a * u_sat) / (1.0 + a)
+    """:func:`spool_step_kernel` on a parameter record."""
+    return spool_step_kernel(xv, u, dt_s, param_vector(hp))
 
 
 def pressure_step(
@@ -110,38 +278,18 @@ def pressure_step(
     dt_s: float,
     hp: HydraulicParams,
 ) -> tuple[float, float]:
-    """P1⁺, P2⁺ after one linearly-implicit Euler step of Eq. 1, clamped at the cavitation floor."""
-    v1, v2 = hp.chamber_volumes_m3(q_rad)
-    q1, q2, dq1, dq2 = valve_flows(xv, p1_pa, p2_pa, hp)
-    cl = hp.leakage_m3_s_pa
-    ql = cl * (p1_pa - p2_pa)
-    c1 = hp.bulk_modulus_pa / v1
-    c2 = hp.bulk_modulus_pa / v2
-    sh = hp.moment_arm_m * qdot_rad_s
-    f1 = c1 * (hp.area_1_m2 * sh + q1 - ql)
-    f2 = c2 * (-hp.area_2_m2 * sh - q2 + ql)
-    # (I − dt·J) ΔP = dt·f with J = ∂f/∂P (2×2, closed-form solve).
-    a11 = 1.0 - dt_s * c1 * (dq1 - cl)
-    a12 = -dt_s * c1 * cl
-    a21 = -dt_s * c2 * cl
-    a22 = 1.0 - dt_s * c2 * (-dq2 - cl)
-    det = a11 * a22 - a12 * a21
-    b1 = dt_s * f1
-    b2 = dt_s * f2
-    floor = hp.cavitation_pa
-    p1n = p1_pa + (b1 * a22 - a12 * b2) / det
-    p2n = p2_pa + (a11 * b2 - a21 * b1) / det
-    return (p1n if p1n > floor else floor), (p2n if p2n > floor else floor)
+    """:func:`pressure_step_kernel` on a parameter record."""
+    return pressure_step_kernel(q_rad, qdot_rad_s, xv, p1_pa, p2_pa, dt_s, param_vector(hp))
 
 
 def cylinder_torque_nm(p1_pa: float, p2_pa: float, hp: HydraulicParams) -> float:
-    """τ = −h·(A1·P1 − A2·P2) [N·m] on the knee (Eq. 1)."""
-    return -hp.moment_arm_m * (hp.area_1_m2 * p1_pa - hp.area_2_m2 * p2_pa)
+    """:func:`cylinder_torque_kernel` on a parameter record."""
+    return cylinder_torque_kernel(p1_pa, p2_pa, param_vector(hp))
 
 
 def friction_torque_nm(qdot_rad_s: float, hp: HydraulicParams) -> float:
-    """−A·S(q̇), S(q̇) = (2/π)·atan(c·q̇) [N·m] (Eq. 1; c = 900 s/rad in the paper)."""
-    return -hp.coulomb_nm * _TWO_OVER_PI * math.atan(hp.coulomb_slope_s_rad * qdot_rad_s)
+    """:func:`friction_torque_kernel` on a parameter record."""
+    return friction_torque_kernel(qdot_rad_s, param_vector(hp))
 
 
 def null_pressures(tau_cyl_nm: float, hp: HydraulicParams) -> tuple[float, float]:
@@ -167,16 +315,18 @@ def linear_damping_ratio(q_rad: float, inertia_kgm2: float, damping_nms: float, 
     """Damping ratio of the oil-column mode at a closed valve, from its linearisation.
 
     Uses the eigenvalues of the 3-state linear model (q̇, P1, P2) at x_v = 0 with viscous
-    damping and internal leakage; the laminar valve null adds no flow at x_v = 0.  Returns ζ
-    of the oscillatory pair.
+    damping, internal leakage and valve null leakage (conductance 2·Cn from each chamber to
+    a fixed pressure); the orifice terms carry no flow at x_v = 0.  Returns ζ of the
+    oscillatory pair.
     """
     v1, v2 = hp.chamber_volumes_m3(q_rad)
     h, a1, a2, be, cl = hp.moment_arm_m, hp.area_1_m2, hp.area_2_m2, hp.bulk_modulus_pa, hp.leakage_m3_s_pa
+    dn = 2.0 * hp.null_leakage_m3_s_pa
     jac = np.array(
         [
             [-damping_nms / inertia_kgm2, -h * a1 / inertia_kgm2, h * a2 / inertia_kgm2],
-            [be / v1 * a1 * h, -be / v1 * cl, be / v1 * cl],
-            [-be / v2 * a2 * h, be / v2 * cl, -be / v2 * cl],
+            [be / v1 * a1 * h, -be / v1 * (cl + dn), be / v1 * cl],
+            [-be / v2 * a2 * h, be / v2 * cl, -be / v2 * (cl + dn)],
         ]
     )
     ev = np.linalg.eigvals(jac)
@@ -202,15 +352,16 @@ def eq1_rhs(
     no joint limits, x_v = sat(u(t)).
     """
     q, qd, p1, p2 = y
-    xv = spool_step(0.0, u_of_t(t_s), 0.0, hp)
+    prm = param_vector(hp)
+    xv = spool_step_kernel(0.0, u_of_t(t_s), 0.0, prm)
     p1e = max(p1, hp.cavitation_pa)
     p2e = max(p2, hp.cavitation_pa)
-    p1d, p2d = pressure_rates(q, qd, xv, p1e, p2e, hp)
+    p1d, p2d = pressure_rates_kernel(q, qd, xv, p1e, p2e, prm)
     tau = (
-        cylinder_torque_nm(p1e, p2e, hp)
+        cylinder_torque_kernel(p1e, p2e, prm)
         - gravity_nm * math.sin(q)
         - damping_nms * qd
-        + friction_torque_nm(qd, hp)
+        + friction_torque_kernel(qd, prm)
     )
     return [qd, tau / inertia_kgm2, p1d, p2d]
 
@@ -235,6 +386,11 @@ class HydraulicPlugin:
 
         with HydraulicPlugin(model, data, hyd, ids):
             mujoco.mj_step(model, data, nstep=40)
+
+    The plugin is bound to ``data``: a callback for any other MjData (another MjData stepped
+    while the plugin is installed, or a model compiled inside the ``with``) applies no
+    hydraulics and is counted, and leaving the ``with`` then raises RuntimeError.
+    :class:`exo_mj.fastpath.FastHydraulicPlugin` has the same API and semantics.
     """
 
     _active: "HydraulicPlugin | None" = None
@@ -245,6 +401,7 @@ class HydraulicPlugin:
         self.hp = hp
         self.ids = ids
         self.dt_s = float(model.opt.timestep)
+        self._prm = param_vector(hp)
         # Views bound once: the callbacks run every physics step.
         self._act = data.act
         self._act_dot = data.act_dot
@@ -252,31 +409,53 @@ class HydraulicPlugin:
         self._qpos = data.qpos
         self._qvel = data.qvel
         self._tau_nm = 0.0
+        self._foreign = 0
 
     # -- callbacks ----------------------------------------------------------
     def _act_dyn(self, m, d, act_id: int) -> float:
         if act_id != self.ids.cylinder:
             return 0.0
+        if d is not self.data:
+            self._foreign += 1
+            return 0.0
         ids = self.ids
         a = ids.act_adr
-        hp = self.hp
         dt = self.dt_s
         # Python floats, not numpy scalars: arithmetic on the latter is ~3x slower.
         p1, p2, xv = self._act[a : a + 3].tolist()
-        xv_new = spool_step(xv, self._ctrl.item(act_id), dt, hp)
-        p1n, p2n = pressure_step(self._qpos.item(ids.qpos_adr), self._qvel.item(ids.dof_adr), xv_new, p1, p2, dt, hp)
-        self._act_dot[a : a + 3] = ((p1n - p1) / dt, (p2n - p2) / dt, (xv_new - xv) / dt)
+        r1, r2, rv, tau = actuator_update_kernel(
+            self._qpos.item(ids.qpos_adr), self._qvel.item(ids.dof_adr), self._ctrl.item(act_id), p1, p2, xv, dt,
+            self._prm,
+        )  # fmt: skip
+        self._act_dot[a : a + 3] = (r1, r2, rv)
         # MuJoCo evaluates activation dynamics before actuator forces in every mj_forward, so
         # _act_bias below returns the torque of the *updated* pressures (symplectic coupling).
-        self._tau_nm = cylinder_torque_nm(p1n, p2n, hp)
+        self._tau_nm = tau
         return 0.0  # ignored by MuJoCo for actdim > 1
 
     def _act_bias(self, m, d, act_id: int) -> float:
+        if d is not self.data:
+            self._foreign += 1
+            return 0.0
         if act_id == self.ids.cylinder:
             return self._tau_nm
         if act_id == self.ids.friction:
-            return friction_torque_nm(self._qvel.item(self.ids.dof_adr), self.hp)
+            return friction_torque_kernel(self._qvel.item(self.ids.dof_adr), self._prm)
         return 0.0
+
+    # -- installation (overridden by the native plugin) ---------------------
+    def _install(self) -> None:
+        mujoco.set_mjcb_act_dyn(self._act_dyn)
+        mujoco.set_mjcb_act_bias(self._act_bias)
+
+    def _uninstall(self) -> None:
+        mujoco.set_mjcb_act_dyn(None)
+        mujoco.set_mjcb_act_bias(None)
+
+    @property
+    def foreign_calls(self) -> int:
+        """Callbacks refused so far because they came for an MjData other than ``data``."""
+        return self._foreign
 
     # -- context manager ----------------------------------------------------
     def __enter__(self) -> "HydraulicPlugin":
@@ -284,12 +463,45 @@ class HydraulicPlugin:
             raise RuntimeError("another HydraulicPlugin is already installed in this process")
         if mujoco.get_mjcb_act_dyn() is not None or mujoco.get_mjcb_act_bias() is not None:
             raise RuntimeError("mjcb_act_dyn/mjcb_act_bias are already set by someone else")
-        mujoco.set_mjcb_act_dyn(self._act_dyn)
-        mujoco.set_mjcb_act_bias(self._act_bias)
+        self._foreign = 0
+        self._install()
         HydraulicPlugin._active = self
         return self
 
-    def __exit__(self, *exc) -> None:
-        mujoco.set_mjcb_act_dyn(None)
-        mujoco.set_mjcb_act_bias(None)
-        HydraulicPlugin._active = None
+    def __exit__(self, exc_type, *exc) -> None:
+        try:
+            foreign = self.foreign_calls
+        finally:
+            self._uninstall()
+            HydraulicPlugin._active = None
+        if foreign and exc_type is None:
+            raise RuntimeError(
+                f"the hydraulic callbacks were invoked {foreign} time(s) for an MjData other than the one "
+                "the plugin is bound to and applied no hydraulics there; step only the bound MjData and "
+                "compile models outside the plugin's 'with' block"
+            )
+
+
+def numba_available() -> bool:
+    """Whether numba can be imported (without importing it)."""
+    return importlib.util.find_spec("numba") is not None
+
+
+def make_plugin(
+    model: mujoco.MjModel, data: mujoco.MjData, hp: HydraulicParams, ids: PluginIds, fast: bool | None = None
+) -> HydraulicPlugin:
+    """The hydraulic plugin bound to ``data``: native (numba, :mod:`exo_mj.fastpath`) or Python.
+
+    ``fast=None`` uses the native plugin when numba is installed, ``True`` requires it (an
+    ImportError names the missing extra), ``False`` selects the readable Python plugin.  Both
+    give the same results (tests/test_fastpath.py).
+    """
+    if fast is None:
+        fast = numba_available()
+    if not fast:
+        return HydraulicPlugin(model, data, hp, ids)
+    if not numba_available():
+        raise ImportError("the native hydraulic plugin needs numba: pip install 'exo-mj[fast]'")
+    from .fastpath import FastHydraulicPlugin
+
+    return FastHydraulicPlugin(model, data, hp, ids)

@@ -17,7 +17,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
-from .hydraulics import HydraulicPlugin, PluginIds
+from .hydraulics import HydraulicPlugin, PluginIds, make_plugin
 from .params import HYD_NUMERIC_FIELDS, HydraulicParams, ParameterError
 
 DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "data" / "knee_exo.xml"
@@ -69,9 +69,13 @@ class KneeExoModel:
     def dt_s(self) -> float:
         return float(self.model.opt.timestep)
 
-    def plugin(self, data: mujoco.MjData) -> HydraulicPlugin:
-        """The hydraulic actuator plugin bound to ``data`` (a context manager)."""
-        return HydraulicPlugin(self.model, data, self.hyd, self.plugin_ids)
+    def plugin(self, data: mujoco.MjData, fast: bool | None = None) -> HydraulicPlugin:
+        """The hydraulic actuator plugin bound to ``data`` (a context manager).
+
+        ``fast=None``: the native numba plugin if the ``fast`` extra is installed, else the
+        Python one; both give the same results (tests/test_fastpath.py).
+        """
+        return make_plugin(self.model, data, self.hyd, self.plugin_ids, fast=fast)
 
     def plant_dict(self) -> dict[str, Any]:
         """The ``"plant"`` block of result.json: effective SI parameters actually simulated."""

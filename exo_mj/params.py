@@ -73,6 +73,7 @@ HYD_NUMERIC_FIELDS: dict[str, str] = {
     "hyd_max_pressure_pa": "max_pressure_pa",
     "knee_coulomb_nm": "coulomb_nm",
     "knee_coulomb_slope_s_rad": "coulomb_slope_s_rad",
+    "hyd_null_leakage_m3_s_pa": "null_leakage_m3_s_pa",
 }
 
 
@@ -104,6 +105,7 @@ class HydraulicParams:
     max_pressure_pa: float  #: pressure above which the run is declared diverged [Pa]
     coulomb_nm: float  #: A, Coulomb friction amplitude of the paper's A·S(q̇) [N·m]
     coulomb_slope_s_rad: float  #: slope of S(q̇) = (2/π)·atan(c·q̇), c [s/rad]; paper: 900
+    null_leakage_m3_s_pa: float  #: valve null leakage, each metering edge P→A, A→T, P→B, B→T [m³/(s·Pa)]
 
     def __post_init__(self) -> None:
         _check(self, HYD_RANGES)
@@ -174,6 +176,7 @@ HYD_RANGES: dict[str, Range] = {
     "max_pressure_pa": Range(0.0, 1e9, lo_open=True),
     "coulomb_nm": Range(0.0, 1e3),
     "coulomb_slope_s_rad": Range(0.0, 1e6, lo_open=True),
+    "null_leakage_m3_s_pa": Range(0.0, 1e-9),
 }
 
 

@@ -54,9 +54,17 @@
          and kq2 = kq1*A2/A1 (matched, symmetric-flow spool). [m^3/s per unit u per sqrt(Pa)] -->
     <numeric name="hyd_flow_gain_1" data="1.7359380963850853e-08"/>
     <numeric name="hyd_flow_gain_2" data="6.248714153442176e-09"/>
-    <!-- Internal (cross-piston) leakage.  Real cylinders and valves leak; 2e-12 m^3/(s*Pa)
-         damps the oil-column mode enough for the paper's gains to work (NOTES §2). -->
-    <numeric name="hyd_leakage_m3_s_pa" data="2.0e-12"/>
+    <!-- Internal (cross-piston) leakage of a serviceable piston seal: 1e-13 m^3/(s*Pa), i.e.
+         0.024 L/min at 4 MPa across the piston. -->
+    <numeric name="hyd_leakage_m3_s_pa" data="1.0e-13"/>
+    <!-- Valve null leakage, a laminar conductance on each metering edge (P->A, A->T, P->B, B->T).
+         A zero-lap valve with no leakage leaves the oil-column mode almost undamped (zeta ~ 0.01)
+         and every controller of the paper excites it (NOTES §2).  2e-12 m^3/(s*Pa) per edge
+         (0.55 L/min tare flow at 4.6 MPa, the order quoted for small servo valves) gives
+         zeta ~ 0.3 at null, holds both chambers near (Ps+Pr)/2 and, unlike the same amount of
+         cross-piston leakage, neither lets a held load sink nor lets the meter-in chamber
+         cavitate when the load overruns. -->
+    <numeric name="hyd_null_leakage_m3_s_pa" data="2.0e-12"/>
     <!-- Laminar region of the orifice: flow ~ dP/sqrt(dP_lam) for |dP| << dP_lam, so dQ/dP stays
          finite at dP = 0 (as Simscape Fluids / Modelica orifices do).  5e4 Pa ~ 1 % of Ps. -->
     <numeric name="hyd_laminar_dp_pa" data="5.0e4"/>

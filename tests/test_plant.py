@@ -53,6 +53,7 @@ def test_oil_mass_conserved_with_closed_valve(write_model):
     semi-implicit step freezes V during a 0.25 ms step, an O(dt) error measured at ~2e-6.
     """
     xml = set_numeric(default_xml(), "hyd_leakage_m3_s_pa", "0")
+    xml = set_numeric(xml, "hyd_null_leakage_m3_s_pa", "0")
     km = load_model(write_model(xml))
     human = SumOfSines(amplitudes_rad=(0.3,), frequencies_hz=(0.5,), phases_rad=(0.0,), offset_rad=0.2)
     res = simulate(km, ValveSequence([(0.0, 0.0)]), human, duration_s=4.0, sensors=NOISELESS)
@@ -75,6 +76,7 @@ def test_steady_speed_matches_orifice_equation(write_model):
     """
     xml = default_xml().replace('gravity="0 0 -9.81"', 'gravity="0 0 0"')
     xml = set_numeric(xml, "hyd_leakage_m3_s_pa", "0")
+    xml = set_numeric(xml, "hyd_null_leakage_m3_s_pa", "0")
     km = load_model(write_model(xml), interface_stiffness_nm_rad=0.0)
     hp, mech = km.hyd, km.mech
     u = 0.2
@@ -113,7 +115,8 @@ def test_payload_gravity_torque_after_xml_edit(write_model):
 
 def _radau_error(dt_s: float) -> tuple[float, float]:
     """Max |Δq| [rad] and max |ΔP|/Ps of the MuJoCo plant against Radau on Eq. 1."""
-    overrides = {"hyd_leakage_m3_s_pa": 0.0, "hyd_laminar_dp_pa": 0.0, "hyd_spool_bandwidth_rad_s": 0.0}
+    overrides = {"hyd_leakage_m3_s_pa": 0.0, "hyd_null_leakage_m3_s_pa": 0.0, "hyd_laminar_dp_pa": 0.0,
+                 "hyd_spool_bandwidth_rad_s": 0.0}  # fmt: skip
     km = load_model(interface_stiffness_nm_rad=0.0, hyd_overrides=overrides)
     km.model.opt.timestep = dt_s
     steps = [(0.0, 0.3), (0.3, -0.4), (0.6, 0.15), (0.9, -0.05), (1.2, 0.5), (1.5, 0.0)]
@@ -162,7 +165,7 @@ def test_oil_column_natural_frequency():
     """Closed valve, no leakage/damping/friction/spring: small oscillations about q = 0 have
     ω² = (h²βe(A1²/V1 + A2²/V2) + m g l_c)/J.  Tolerance 0.5 % (period from zero crossings)."""
     km = load_model(
-        interface_stiffness_nm_rad=0.0, hyd_overrides={"hyd_leakage_m3_s_pa": 0.0, "knee_coulomb_nm": 0.0}
+        interface_stiffness_nm_rad=0.0, hyd_overrides={"hyd_leakage_m3_s_pa": 0.0, "hyd_null_leakage_m3_s_pa": 0.0, "knee_coulomb_nm": 0.0}
     )
     m = km.model
     m.dof_damping[km.knee_dof] = 0.0
@@ -262,3 +265,53 @@ def test_divergence_is_reported_with_time_and_state(write_model):
     assert res.status == "failed"
     assert "diverged at t =" in res.message and "P1 =" in res.message
     assert 0 < res.trajectory.n < 200
+
+
+def test_null_leakage_damping_matches_linearisation(write_model):
+    """Centred valve, no gravity, no friction: the valve's null leakage holds both chambers at
+    (Ps + Pr)/2 and the human spring balances the resulting −h(A1 − A2)(Ps + Pr)/2.  A small
+    velocity kick about that equilibrium rings at the frequency and damping ratio of the
+    linearised (q, q̇, P1, P2) model: the responses agree to 5 % of the peak (measured 2.8 %,
+    the phase error of first-order time stepping at dt·ω ≈ 0.02; without the null leakage
+    the mode would ring at ζ ≈ 0.01 and miss by ~100 %)."""
+    xml = default_xml().replace('gravity="0 0 -9.81"', 'gravity="0 0 0"')
+    xml = set_numeric(xml, "knee_coulomb_nm", "0")
+    km = load_model(write_model(xml))
+    hp, mech = km.hyd, km.mech
+    m = km.model
+    m.dof_damping[km.knee_dof] = 0.0
+    k = mech.interface_stiffness_nm_rad
+    p_mid = 0.5 * (hp.supply_pressure_pa + hp.return_pressure_pa)
+    tau = -hp.moment_arm_m * (hp.area_1_m2 - hp.area_2_m2) * p_mid
+    qh, q0 = 0.8, 0.8 + tau / k  # K·(qh − q0) + τ = 0
+    d = mujoco.MjData(m)
+    initial_state(km, d, q0, qh)
+    a = km.plugin_ids.act_adr
+    d.act[a : a + 3] = (p_mid, p_mid, 0.0)
+    d.qvel[km.knee_dof] = 0.01
+    n = 2000
+    qs = np.empty(n)
+    with km.plugin(d):
+        for i in range(n):
+            mujoco.mj_step(m, d)
+            qs[i] = d.qpos[km.knee_qpos] - q0
+    # Linearisation: x = (q, q̇, P1, P2).
+    v1, v2 = hp.chamber_volumes_m3(q0)
+    h, a1, a2, be = hp.moment_arm_m, hp.area_1_m2, hp.area_2_m2, hp.bulk_modulus_pa
+    cl, dn, j = hp.leakage_m3_s_pa, 2 * hp.null_leakage_m3_s_pa, mech.J_kgm2
+    jac = np.array([
+        [0.0, 1.0, 0.0, 0.0],
+        [-k / j, 0.0, -h * a1 / j, h * a2 / j],
+        [0.0, be / v1 * a1 * h, -be / v1 * (cl + dn), be / v1 * cl],
+        [0.0, -be / v2 * a2 * h, be / v2 * cl, -be / v2 * (cl + dn)],
+    ])  # fmt: skip
+    ev = np.linalg.eigvals(jac)
+    lam = ev[np.argmax(ev.imag)]
+    assert -lam.real / abs(lam) > 0.2, "null leakage must damp the oil column"
+    from scipy.linalg import expm
+
+    t = np.arange(1, n + 1) * m.opt.timestep
+    x0 = np.array([0.0, 0.01, 0.0, 0.0])
+    q_lin = np.array([(expm(jac * ti) @ x0)[0] for ti in t[::10]])
+    err = np.max(np.abs(qs[::10] - q_lin)) / np.max(np.abs(q_lin))
+    assert err < 0.05

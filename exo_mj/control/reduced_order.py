@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -24,21 +24,14 @@ from exo_mj.params import HydraulicParams
 
 
 def paper_hydraulics(**overrides: float) -> HydraulicParams:
-    """The paper's cylinder (Experiment section), h = 0.05 m, βe = 7e8 Pa, no leakage, ideal valve.
-
-    kq1 = (1/VF)·A1·h/√((Ps − Pr)/2) with VF = 0.6, kq2 = kq1·A2/A1 (NOTES §2), so u = 1
-    gives ≈ 1/0.6 rad/s at mid pressures.
+    """The default model's cylinder and valve (paper geometry, models/knee_exo.xml) with the
+    effects the reduced-order model leaves out switched off: no leakage of either kind, no
+    laminar region, an ideal valve.  ``overrides`` replace fields by name.
     """
-    ps, pr, a1, a2, h = 4.6e6, 0.05e6, 3.142e-4, 1.131e-4, 0.05
-    kq1 = (1.0 / 0.6) * a1 * h / math.sqrt((ps - pr) / 2.0)
-    values = dict(
-        supply_pressure_pa=ps, return_pressure_pa=pr, area_1_m2=a1, area_2_m2=a2,
-        volume_1_m3=9.896e-5, volume_2_m3=2.0595e-5, bulk_modulus_pa=7e8, moment_arm_m=h,
-        flow_gain_1=kq1, flow_gain_2=kq1 * a2 / a1, leakage_m3_s_pa=0.0, laminar_dp_pa=0.0,
-        spool_bandwidth_rad_s=0.0, valve_limit=1.0, cavitation_pa=1e3, max_pressure_pa=3 * ps,
-        coulomb_nm=0.048, coulomb_slope_s_rad=900.0,
-    )
-    return HydraulicParams(**{**values, **overrides})
+    from exo_mj.model import load_model  # MuJoCo compile: only when a test asks for it
+
+    base = dict(leakage_m3_s_pa=0.0, null_leakage_m3_s_pa=0.0, laminar_dp_pa=0.0, spool_bandwidth_rad_s=0.0)
+    return replace(load_model().hyd, **{**base, **overrides})
 
 
 def _zero(t_s: float) -> float:

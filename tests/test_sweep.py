@@ -1,0 +1,229 @@
+"""Sweeps: config validation, run ids, executors (process pool vs Dask), resume, failures, CLI.
+
+Simulations are deterministic (same parameters and seeds → the same run, bit for bit), so
+metrics from different executors or invocations are compared for exact equality.  Runs
+are 0.5–1 s of simulated time to keep the module well under 40 s on two shared cores.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from exo_mj.cli import main
+from exo_mj.experiments import configure
+from exo_mj.model import load_model
+from exo_mj.params import ParameterError
+from exo_mj.runner import RerunSink, run_experiment
+from exo_mj.sweep import (
+    METRIC_COLUMNS,
+    RESULTS_CSV,
+    load_sweep,
+    parse_sweep,
+    run_id,
+    run_one,
+    run_sweep,
+    simulate_run,
+)
+
+
+def _rows(out: Path) -> list[dict[str, str]]:
+    with (out / RESULTS_CSV).open(newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _grid(duration_s: float, **grid) -> dict:
+    return {"sweep": {"experiment": "set3", "duration_s": duration_s}, "grid": grid}
+
+
+def test_sweep_run_equals_exo_mj_run_and_metric_columns(tmp_path):
+    """A sweep point is the same simulation as `exo-mj run` with those settings (exact), for a
+    cascade (Set3) and the Set1 tracker; every metric of run_metrics has a column."""
+    for exp, low in (("set3", "c1"), ("set1", "c3")):
+        cfg = parse_sweep({"sweep": {"experiment": exp, "duration_s": 0.5}, "fixed": {"low": low}})
+        (params,) = cfg.runs(load_model().sha256)
+        row = run_one(params)
+        ref = run_experiment(configure(exp, low=low, duration_s=0.5), out_dir=tmp_path / exp,
+                             sink=RerunSink(enabled=False))  # fmt: skip
+        assert row["status"] == "completed", row["error"]
+        assert set(ref["metrics"]) == set(METRIC_COLUMNS)
+        for key, col in METRIC_COLUMNS.items():
+            a, b = row[col], ref["metrics"][key]
+            assert a == b or (math.isnan(a) and math.isnan(b)), (exp, key, a, b)
+
+
+def test_plant_edits_reach_the_plant_not_the_controller():
+    """valve_gain_scale multiplies both flow gains of the plant (exactly); with nominal =
+    "baseline" the controller keeps the model's gains, with "plant" it gets the edited ones."""
+    base = load_model().hyd
+    for nominal, expect_scaled in (("baseline", False), ("plant", True)):
+        cfg = parse_sweep({"sweep": {"experiment": "set3", "duration_s": 0.05, "nominal": nominal},
+                           "fixed": {"valve_gain_scale": 1.25, "hyd_bulk_modulus_pa": 9e8}})  # fmt: skip
+        (params,) = cfg.runs("x")
+        km, ctrl, _, res = simulate_run(params)
+        assert res.status == "completed"
+        assert km.hyd.flow_gain_1 == base.flow_gain_1 * 1.25 and km.hyd.flow_gain_2 == base.flow_gain_2 * 1.25
+        assert km.hyd.bulk_modulus_pa == 9e8
+        nom = ctrl.motion_loop.nominal
+        assert nom.flow_gain_1 == (km.hyd.flow_gain_1 if expect_scaled else base.flow_gain_1)
+        assert nom.bulk_modulus_pa == 8.7e7  # the controller's own belief θ̂8, never the plant's
+
+
+def test_random_mode_is_seeded_prefix_stable_and_in_bounds():
+    """Same seed → same runs; more samples keep the first ones; adding a parameter leaves the
+    others' draws unchanged; every draw lies in its range; each sample meets every grid point."""
+
+    def doc(samples, extra=None):
+        rnd = {"hyd_bulk_modulus_pa": {"dist": "loguniform", "low": 3e8, "high": 1.4e9},
+               "payload_kg": {"dist": "uniform", "low": 0.0, "high": 1.72},
+               "human_seed": {"dist": "integers", "low": 0, "high": 9}, **(extra or {})}  # fmt: skip
+        return {"sweep": {"experiment": "set3", "duration_s": 1.0, "mode": "random", "samples": samples, "seed": 7},
+                "grid": {"low": ["c1", "c3"]}, "random": rnd}  # fmt: skip
+
+    a, b = parse_sweep(doc(5)).runs("x"), parse_sweep(doc(5)).runs("x")
+    assert a == b and len(a) == 10
+    assert parse_sweep(doc(8)).runs("x")[:10] == a
+    c = parse_sweep(doc(5, {"k1_per_s": {"dist": "uniform", "low": 10.0, "high": 30.0}})).runs("x")
+    assert [r["hyd_bulk_modulus_pa"] for r in c] == [r["hyd_bulk_modulus_pa"] for r in a]
+    for r in a:
+        assert 3e8 <= r["hyd_bulk_modulus_pa"] <= 1.4e9 and 0.0 <= r["payload_kg"] <= 1.72
+        assert r["human_seed"] in range(10) and r["noise_seed"] == r["human_seed"]
+        assert r["run_id"] == run_id(r)
+    assert [r["low"] for r in a[:2]] == ["c1", "c3"] and a[0]["payload_kg"] == a[1]["payload_kg"]
+
+
+def test_dask_local_cluster_matches_process_pool(tmp_path):
+    """(1) 4 runs × 1 s on a Dask LocalCluster (2 worker processes, 1 thread each) give the
+    same ids, statuses and metric values as on the local process pool: exactly equal, since
+    each run is deterministic wherever it executes."""
+    distributed = pytest.importorskip("distributed")
+    cfg = parse_sweep(_grid(1.0, low=["c1", "c3"], payload_kg=[0.0, 1.72]))
+    pool = run_sweep(cfg, tmp_path / "pool", workers=2, log=None)
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  dashboard_address=None) as cluster:  # fmt: skip
+        dask = run_sweep(cfg, tmp_path / "dask", scheduler=cluster.scheduler_address, log=None)
+    assert pool.exit_code == dask.exit_code == 0 and len(pool.ran) == len(dask.ran) == 4
+    a = {r["run_id"]: r for r in _rows(tmp_path / "pool")}
+    b = {r["run_id"]: r for r in _rows(tmp_path / "dask")}
+    assert a.keys() == b.keys() and len(a) == 4
+    for rid in a:
+        assert a[rid]["status"] == b[rid]["status"] == "completed"
+        for col in METRIC_COLUMNS.values():
+            assert a[rid][col] == b[rid][col], (rid, col)  # the repr of the float: bit-exact
+        assert math.isfinite(float(a[rid]["f_hm_nrms"]))
+
+
+def test_resume_runs_only_missing_ids(tmp_path):
+    """(2) A sweep stopped after 2 of 4 runs, with a torn half-written row at the end of
+    results.csv (what a crash mid-write leaves), resumes: the second call runs exactly the 2
+    missing ids, the first rows stay byte for byte, and each id is in the file once."""
+    cfg = parse_sweep(_grid(0.5, human_seed=[0, 1, 2, 3]))
+    all_ids = [r["run_id"] for r in cfg.runs(load_model().sha256)]
+    first = run_sweep(cfg, tmp_path, workers=2, max_runs=2, log=None)
+    assert len(first.ran) == 2 and not first.complete and first.exit_code == 1
+    path = tmp_path / RESULTS_CSV
+    before = path.read_bytes()
+    with path.open("ab") as fh:
+        fh.write(b"deadbeefdeadbeef,compl")  # torn row, no newline
+    second = run_sweep(cfg, tmp_path, workers=2, log=None)
+    assert sorted(second.ran) == sorted(set(all_ids) - set(first.ran))
+    assert second.skipped == 2 and second.complete and second.exit_code == 0
+    assert path.read_bytes().startswith(before)
+    ids = [r["run_id"] for r in _rows(tmp_path)]
+    assert sorted(ids) == sorted(all_ids)  # each exactly once, the torn row gone
+    third = run_sweep(cfg, tmp_path, workers=2, log=None)
+    assert third.ran == [] and third.skipped == 4
+
+
+def test_failed_run_is_recorded_and_the_others_complete(tmp_path):
+    """(3) One grid value out of range (k1 = −1 1/s; ForceLoop needs k1 > 0) fails its runs
+    with the range in the error; the other runs complete; failures are not retried."""
+    cfg = parse_sweep(_grid(0.5, k1_per_s=[20.0, -1.0], human_seed=[0, 1]))
+    res = run_sweep(cfg, tmp_path, workers=2, log=None)
+    assert res.complete and res.failed == 2 and res.exit_code == 1
+    for r in _rows(tmp_path):
+        if float(r["k1_per_s"]) < 0:
+            assert r["status"] == "failed"
+            assert "k1_per_s = -1.0 is out of range" in r["error"] and "\n" not in r["error"]
+            assert r["f_hm_nrms"] == ""
+        else:
+            assert r["status"] == "completed" and r["error"] == "" and math.isfinite(float(r["f_hm_nrms"]))
+    assert run_sweep(cfg, tmp_path, workers=2, log=None).ran == []
+    assert "failed" in res.summary() and "farc+c3" in res.summary()
+
+
+@pytest.mark.parametrize(
+    "text, message",
+    [
+        ('[sweep]\nexperiment = "set3"\n[grid\n', "is not valid TOML"),
+        ('[sweep]\nexperiment = "set3"\n[grid]\npaylod_kg = [1.0]\n', "'paylod_kg' in [grid]; valid: run"),
+        ('[sweep]\nexperiment = "set3"\n[grid]\npayload_kg = 1.0\n', "[grid] payload_kg must be a non-empty list"),
+        ('[sweep]\nexperiment = "set3"\nsamples = 3\n', 'given but mode = "grid"'),
+        ('[sweep]\nexperiment = "set3"\n[fixed]\nlow = "c2"\ngamma2_per_s2 = 1.0\n', "fixed by the controller name"),
+        ('[sweep]\nexperiment = "set9"\n', "unknown experiment 'set9'"),
+    ],
+)
+def test_cli_bad_toml_is_one_line_exit_2(tmp_path, capsys, text, message):
+    """(4) Bad TOML or a bad entry: exit 2, one line on stderr naming the problem, no run."""
+    cfg = tmp_path / "bad.toml"
+    cfg.write_text(text)
+    code = main(["sweep", str(cfg), "--out", str(tmp_path / "out")])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.startswith("exo-mj: error: ") and err.count("\n") == 1 and message in err, err
+    assert not (tmp_path / "out" / RESULTS_CSV).exists()
+
+
+def test_cli_runs_and_resumes(tmp_path, capsys):
+    """CLI end to end: progress on stderr, summary on stdout, exit 0; again: nothing to run."""
+    cfg = tmp_path / "s.toml"
+    cfg.write_text('[sweep]\nexperiment = "set3"\nduration_s = 0.5\n[grid]\nlow = ["c1", "c3"]\n')
+    out = tmp_path / "out"
+    code = main(["sweep", str(cfg), "--out", str(out), "--workers", "1"])
+    io = capsys.readouterr()
+    assert code == 0 and "[1/2]" in io.err and "[2/2]" in io.err
+    assert "farc+c1" in io.out and "farc+c3" in io.out and "median" in io.out
+    assert main(["sweep", str(cfg), "--out", str(out)]) == 0
+    assert "all 2 runs already" in capsys.readouterr().err
+    assert len(_rows(out)) == 2
+
+
+def test_ctrl_c_keeps_finished_runs_and_resume_completes(tmp_path):
+    """SIGINT to the process group (as a terminal sends it) mid-sweep: exit 130, every row
+    written is whole, and the same command then completes with each id once."""
+    cfg = tmp_path / "s.toml"
+    cfg.write_text('[sweep]\nexperiment = "set3"\nduration_s = 2.0\n[grid]\nhuman_seed = [0, 1, 2, 3, 4, 5]\n')
+    out = tmp_path / "out"
+    argv = [sys.executable, "-m", "exo_mj.cli", "sweep", str(cfg), "--out", str(out), "--workers", "1"]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.time() + 60
+    while time.time() < deadline and (not (out / RESULTS_CSV).exists() or len(_rows(out)) < 1):
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGINT)
+    _, stderr = proc.communicate(timeout=60)
+    assert proc.returncode == 130, stderr
+    assert "Traceback" not in stderr and "interrupted" in stderr  # workers ignore SIGINT; the parent stops them
+    done = _rows(out)
+    assert 1 <= len(done) < 6 and all(r["status"] == "completed" for r in done)
+    assert (out / RESULTS_CSV).read_bytes().endswith(b"\n")
+    assert subprocess.run(argv, capture_output=True, timeout=60).returncode == 0
+    ids = [r["run_id"] for r in _rows(out)]
+    assert len(ids) == len(set(ids)) == 6
+    assert [r["run_id"] for r in _rows(out)[: len(done)]] == [r["run_id"] for r in done]
+
+
+def test_load_sweep_example_file():
+    """examples/sweep.toml parses: 8 samples × 3 controllers."""
+    cfg = load_sweep(Path(__file__).resolve().parents[1] / "examples" / "sweep.toml")
+    runs = cfg.runs("x")
+    assert len(runs) == 24 and {r["low"] for r in runs} == {"c1", "c2", "c3"}
+    with pytest.raises(ParameterError, match="valve_gain_scale or hyd_flow_gain"):
+        parse_sweep({"sweep": {"experiment": "set3"}, "fixed": {"valve_gain_scale": 1.0, "hyd_flow_gain_1": 1e-8}})
