@@ -24,7 +24,7 @@ from .experiments import ExperimentConfig, human_motion, SET1_REFERENCE
 from .human import Hold
 from .metrics import run_metrics
 from .model import BODY_NAMES, KneeExoModel, load_model
-from .params import ParameterError, SensorParams
+from .params import HydraulicParams, ParameterError, SensorParams
 from .sim import SimResult, simulate
 
 SCHEMA = "exo_mj.result/1"
@@ -133,6 +133,39 @@ def set1_reference(t_s: float) -> tuple[float, float]:
     return float(q[0]), float(v[0])
 
 
+def build_experiment(
+    cfg: ExperimentConfig,
+    *,
+    model_path: str | Path | None = None,
+    sensors: SensorParams = SensorParams(),
+    interface_stiffness_nm_rad: float | None = None,
+    hyd_overrides: dict[str, float] | None = None,
+    gains: dict[str, Any] | None = None,
+    nominal_hyd: HydraulicParams | None = None,
+) -> tuple[KneeExoModel, Any, Any]:
+    """Plant, controller and human intent of one experiment configuration.
+
+    Set1 detaches the human (interface stiffness 0) and tracks the paper's point-to-point
+    reference; Set2–Set4 run the cascade against the seeded human motion of ``cfg.seed``.
+    ``nominal_hyd``: the geometry/valve the controller believes (default: the plant's own);
+    ``gains``: controller overrides by field name (see exo_mj.control.make_controller).
+    """
+    set1 = cfg.experiment == "set1"
+    km = load_model(
+        model_path, payload_kg=cfg.payload_kg, hyd_overrides=hyd_overrides,
+        interface_stiffness_nm_rad=0.0 if set1 else interface_stiffness_nm_rad,
+    )  # fmt: skip
+    hyd = km.hyd if nominal_hyd is None else nominal_hyd
+    ts = sensors.sample_time_s
+    if set1:
+        controller = make_controller(None, cfg.low, hyd, reference=set1_reference, sample_time_s=ts, **(gains or {}))
+        human = Hold(set1_reference(0.0)[0])
+    else:
+        controller = make_controller(cfg.high, cfg.low, hyd, sample_time_s=ts, **(gains or {}))
+        human = human_motion(cfg.seed, cfg.duration_s)
+    return km, controller, human
+
+
 def run_experiment(
     cfg: ExperimentConfig,
     *,
@@ -145,16 +178,7 @@ def run_experiment(
 ) -> dict[str, Any]:
     """Simulate one experiment configuration and write its outputs to ``out_dir``."""
     out = prepare_out_dir(out_dir)
-    if cfg.experiment == "set1":
-        km = load_model(model_path, payload_kg=cfg.payload_kg, interface_stiffness_nm_rad=0.0)
-        controller = make_controller(
-            None, cfg.low, km.hyd, reference=set1_reference, sample_time_s=sensors.sample_time_s
-        )
-        human = Hold(float(SET1_REFERENCE(np.array([0.0]))[0][0]))
-    else:
-        km = load_model(model_path, payload_kg=cfg.payload_kg)
-        controller = make_controller(cfg.high, cfg.low, km.hyd, sample_time_s=sensors.sample_time_s)
-        human = human_motion(cfg.seed, cfg.duration_s)
+    km, controller, human = build_experiment(cfg, model_path=model_path, sensors=sensors)
     res = simulate(km, controller, human, duration_s=cfg.duration_s, sensors=sensors, seed=cfg.seed, progress=progress)
     name = f"{cfg.experiment} {(cfg.high + '+') if cfg.high else ''}{cfg.low}"
     return write_outputs(

@@ -439,12 +439,9 @@ def simulate_run(params: Mapping[str, Any], model_path: str | Path | None = None
     Returns (km, controller, ExperimentConfig, SimResult).  Raises what configure,
     load_model and make_controller raise for invalid values.
     """
-    from .control import make_controller
-    from .experiments import SET1_REFERENCE, human_motion
-    from .human import Hold
     from .model import load_model
     from .params import SensorParams
-    from .runner import set1_reference
+    from .runner import build_experiment
     from .sim import simulate
 
     p = dict(params)
@@ -457,24 +454,16 @@ def simulate_run(params: Mapping[str, Any], model_path: str | Path | None = None
     stiffness = p.pop("interface_stiffness_nm_rad", None)
     scale = p.pop("valve_gain_scale", None)
     hyd = {n: p.pop(n) for n in list(p) if n in HYD_NUMERIC_FIELDS}
-    gains = p
     cfg = configure(exp, high=high, low=low, payload_kg=payload, duration_s=duration, seed=human_seed)
     base = load_model(model_path)
     if scale is not None:
         hyd["hyd_flow_gain_1"] = base.hyd.flow_gain_1 * scale
         hyd["hyd_flow_gain_2"] = base.hyd.flow_gain_2 * scale
-    if exp == "set1":
-        stiffness = 0.0  # as exo_mj.runner.run_experiment: the human is detached
-    km = load_model(model_path, payload_kg=cfg.payload_kg, interface_stiffness_nm_rad=stiffness, hyd_overrides=hyd)
     sensors = SensorParams()
-    ctrl_hyd = base.hyd if nominal == "baseline" else km.hyd
-    if exp == "set1":
-        controller = make_controller(None, cfg.low, ctrl_hyd, reference=set1_reference,
-                                     sample_time_s=sensors.sample_time_s, **gains)  # fmt: skip
-        human = Hold(float(SET1_REFERENCE(np.array([0.0]))[0][0]))
-    else:
-        controller = make_controller(cfg.high, cfg.low, ctrl_hyd, sample_time_s=sensors.sample_time_s, **gains)
-        human = human_motion(human_seed, cfg.duration_s)
+    km, controller, human = build_experiment(
+        cfg, model_path=model_path, sensors=sensors, interface_stiffness_nm_rad=stiffness, hyd_overrides=hyd,
+        gains=p, nominal_hyd=base.hyd if nominal == "baseline" else None,
+    )  # fmt: skip
     res = simulate(km, controller, human, duration_s=cfg.duration_s, sensors=sensors, seed=noise_seed,
                    record_poses=record_poses)  # fmt: skip
     return km, controller, cfg, res
