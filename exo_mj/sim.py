@@ -61,6 +61,13 @@ EXTRA_COLUMNS = ("qdot_ref_rad_s", "xv", "tau_cyl_nm")
 MEAS_COLUMNS = ("meas_q_rad", "meas_qdot_rad_s", "meas_f_hm_nm", "meas_p1_pa", "meas_p2_pa")
 
 
+def _index(ids: tuple[int, ...]) -> slice | np.ndarray:
+    """A slice when the ids are consecutive (a view copy costs a third of fancy indexing)."""
+    if list(ids) == list(range(ids[0], ids[0] + len(ids))):
+        return slice(ids[0], ids[0] + len(ids))
+    return np.array(ids)
+
+
 def substeps_per_sample(km: KneeExoModel, sample_time_s: float) -> int:
     """ts/dt, which must be a whole number of physics steps."""
     ratio = sample_time_s / km.dt_s
@@ -146,8 +153,8 @@ def simulate(
         if record_poses
         else (),
     )
-    body_ids = np.array(km.body_ids) if record_poses else None
-    site_ids = np.array(km.site_ids) if record_poses else None
+    body_ids = _index(km.body_ids) if record_poses else None
+    site_ids = _index(km.site_ids) if record_poses else None
     hp = km.hyd
     kq, kd, hq, hd = km.knee_qpos, km.knee_dof, km.human_qpos, km.human_dof
     a = km.plugin_ids.act_adr
@@ -161,48 +168,55 @@ def simulate(
     every = max(1, n_ticks // 100)
     t_wall = time.perf_counter()
     k = 0
+    # Bound once; Python floats in the loop (numpy scalar arithmetic is several times slower).
+    qpos, qvel, act, ctrl = d.qpos, d.qvel, d.act, d.ctrl
+    xpos, xquat, site_xpos = d.xpos, d.xquat, d.site_xpos
+    qh_list, qh_vel_list = qh.tolist(), qh_vel.tolist()
+    vlim = hp.valve_limit
     with km.plugin(d):
         try:
             for k in range(n_ticks):
                 t = k * ts
-                d.qpos[hq] = qh[k]
-                d.qvel[hd] = qh_vel[k]
-                q = d.qpos[kq]
-                p1, p2 = d.act[a], d.act[a + 1]
-                f_true = stiff * (qh[k] - q)
+                qhk = qh_list[k]
+                qpos[hq] = qhk
+                qvel[hd] = qh_vel_list[k]
+                q = qpos.item(kq)
+                p1, p2, xv = act[a : a + 3].tolist()
+                f_true = stiff * (qhk - q)
                 meas = suite.measure(t, q, f_true, p1, p2)
                 if k == 0:
                     controller.reset(meas)
                 u = float(controller.update(meas))
                 if not math.isfinite(u):
                     raise SimulationDiverged(f"controller returned u = {u} at t = {t:.4f} s")
-                u_sat = min(max(u, -hp.valve_limit), hp.valve_limit)
-                d.ctrl[cyl] = u_sat
+                u_sat = vlim if u > vlim else (-vlim if u < -vlim else u)
+                ctrl[cyl] = u_sat
 
                 row = buf.row()
                 diag = controller.diagnostics()
                 # Same order as CORE_COLUMNS + EXTRA_COLUMNS + MEAS_COLUMNS.
                 row[:i_diag] = (
-                    t, q, d.qvel[kd], qh[k], f_true, p1, p2, u_sat, diag.get("x2d", math.nan),
-                    diag.get("x2d_dot", math.nan), d.act[a + 2], cylinder_torque_nm(p1, p2, hp),
+                    t, q, qvel.item(kd), qhk, f_true, p1, p2, u_sat, diag.get("x2d", math.nan),
+                    diag.get("x2d_dot", math.nan), xv, cylinder_torque_nm(p1, p2, hp),
                     meas.q_rad, meas.qdot_rad_s, meas.f_hm_nm, meas.p1_pa, meas.p2_pa,
                 )  # fmt: skip
-                for j in range(ndiag):
-                    row[i_diag + j] = diag[diag_names[j]]
+                if ndiag:
+                    row[i_diag:] = [diag[n] for n in diag_names]
                 if record_poses:
                     bpos, bquat, spos = buf.poses()
-                    bpos[:] = d.xpos[body_ids]
-                    bquat[:] = d.xquat[body_ids]
-                    spos[:] = d.site_xpos[site_ids]
+                    bpos[:] = xpos[body_ids]
+                    bquat[:] = xquat[body_ids]
+                    spos[:] = site_xpos[site_ids]
                 buf.commit()
 
                 mujoco.mj_step(m, d, nstep=nsub)
 
-                p1n, p2n = d.act[a], d.act[a + 1]
-                if not (math.isfinite(d.qpos[kq]) and math.isfinite(d.qvel[kd]) and p1n < pmax and p2n < pmax):
+                qn, qdn = qpos.item(kq), qvel.item(kd)
+                p1n, p2n = act.item(a), act.item(a + 1)
+                if not (math.isfinite(qn) and math.isfinite(qdn) and p1n < pmax and p2n < pmax):
                     raise SimulationDiverged(
-                        f"plant diverged at t = {t + ts:.4f} s: q = {d.qpos[kq]:.6g} rad, "
-                        f"qdot = {d.qvel[kd]:.6g} rad/s, P1 = {p1n:.6g} Pa, P2 = {p2n:.6g} Pa "
+                        f"plant diverged at t = {t + ts:.4f} s: q = {qn:.6g} rad, "
+                        f"qdot = {qdn:.6g} rad/s, P1 = {p1n:.6g} Pa, P2 = {p2n:.6g} Pa "
                         f"(limit {pmax:g} Pa), u = {u_sat:.4g}"
                     )
                 if progress is not None and k % every == 0:
