@@ -17,7 +17,7 @@ import json
 import sys
 from pathlib import Path
 
-from .experiments import EXPERIMENTS, HIGH_LEVEL, LOW_LEVEL
+from .experiments import EXPERIMENTS, HIGH_LEVEL, HUMAN_MOTIONS, LOW_LEVEL
 
 
 EXIT_CODES = {"completed": 0, "failed": 1, "interrupted": 130}
@@ -54,6 +54,8 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--payload-kg", type=float, default=None, help="payload mass [kg] (Set4 default 1.72)")
     run.add_argument("--duration", type=float, default=None, help="simulated time [s]")
     run.add_argument("--seed", type=int, default=0, help="seed of the human motion and sensor noise")
+    run.add_argument("--human", choices=HUMAN_MOTIONS, default="smooth_random",
+                     help="human intent of Set2-4 (default smooth_random)")  # fmt: skip
     run.add_argument("--out", type=Path, required=True, help="output directory")
     _add_rerun(run)
 
@@ -116,7 +118,7 @@ def main(argv: list[str] | None = None) -> int:
 
             cfg = configure(
                 args.experiment, high=args.high, low=args.low, payload_kg=args.payload_kg,
-                duration_s=args.duration, seed=args.seed,
+                duration_s=args.duration, seed=args.seed, human_kind=args.human,
             )  # fmt: skip
             res = run_experiment(
                 cfg, out_dir=args.out, model_path=args.model, sink=_sink(args),

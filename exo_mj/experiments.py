@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
 
-from .human import PointToPoint, SmoothRandom
+from .human import PointToPoint, SmoothRandom, SumOfSines
 from .params import ParameterError
 
 EXPERIMENTS = ("set1", "set2", "set3", "set4")
@@ -46,6 +46,7 @@ class ExperimentConfig:
     duration_s: float
     seed: int
     human: dict = field(default_factory=dict)  #: human-motion description (kind + parameters)
+    human_kind: str = "smooth_random"  #: one of HUMAN_MOTIONS (Set2–Set4)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -59,6 +60,7 @@ def configure(
     payload_kg: float | None = None,
     duration_s: float | None = None,
     seed: int = 0,
+    human_kind: str = "smooth_random",
 ) -> ExperimentConfig:
     """Fill the paper's defaults for an experiment and check the choices.
 
@@ -83,16 +85,36 @@ def configure(
     duration = DEFAULT_DURATION_S[experiment] if duration_s is None else float(duration_s)
     if not duration > 0:
         raise ParameterError(f"duration {duration_s!r} s is invalid; it must be > 0 s")
+    if human_kind not in HUMAN_MOTIONS:
+        raise ParameterError(f"unknown human motion {human_kind!r}; valid: {', '.join(HUMAN_MOTIONS)}")
     if experiment == "set1":
         human = {"kind": "hold", "note": "human detached (interface stiffness 0)", "reference": SET1_REFERENCE.describe()}
     else:
-        human = human_motion(seed, duration).describe()
-    return ExperimentConfig(experiment, high, low, payload_kg, duration, int(seed), human)
+        human = human_motion(seed, duration, human_kind).describe()
+    return ExperimentConfig(experiment, high, low, payload_kg, duration, int(seed), human, human_kind)
 
 
-def human_motion(seed: int, duration_s: float) -> SmoothRandom:
-    """The human intent of Set2–Set4: 0.15 rad/s rms, 0.4 Hz band, around 0.4 rad."""
-    return SmoothRandom(seed=seed, duration_s=duration_s)
+#: Human intents for Set2–Set4, all at the speeds of the paper's Figs. 6 and 9 (a few tenths
+#: of a rad/s) around 0.4 rad.
+HUMAN_MOTIONS = ("smooth_random", "sum_of_sines", "point_to_point")
+
+
+def human_motion(seed: int, duration_s: float, kind: str = "smooth_random") -> SmoothRandom | SumOfSines | PointToPoint:
+    """The human intent of Set2–Set4.
+
+    * ``smooth_random`` (default): seeded band-limited motion, 0.15 rad/s rms, 0.4 Hz band,
+      around 0.4 rad, peaks ≈ 0.45 rad/s — a person moving the shank by hand;
+    * ``sum_of_sines``: 0.25 rad at 0.15 Hz plus 0.1 rad at 0.4 Hz around 0.4 rad (peak
+      0.49 rad/s), deterministic;
+    * ``point_to_point``: rest-to-rest 0.2 ↔ 0.6 rad at 0.3 rad/s, 0.6 rad/s², 1 s dwells.
+    """
+    if kind == "smooth_random":
+        return SmoothRandom(seed=seed, duration_s=duration_s)
+    if kind == "sum_of_sines":
+        return SumOfSines(amplitudes_rad=(0.25, 0.1), frequencies_hz=(0.15, 0.4), phases_rad=(0.0, 0.0), offset_rad=0.4)
+    if kind == "point_to_point":
+        return PointToPoint(waypoints_rad=(0.2, 0.6), v_max_rad_s=0.3, a_max_rad_s2=0.6, dwell_s=1.0)
+    raise ParameterError(f"unknown human motion {kind!r}; valid: {', '.join(HUMAN_MOTIONS)}")
 
 
 @dataclass(frozen=True)

@@ -162,7 +162,7 @@ def build_experiment(
         human = Hold(set1_reference(0.0)[0])
     else:
         controller = make_controller(cfg.high, cfg.low, hyd, sample_time_s=ts, **(gains or {}))
-        human = human_motion(cfg.seed, cfg.duration_s)
+        human = human_motion(cfg.seed, cfg.duration_s, cfg.human_kind)
     return km, controller, human
 
 

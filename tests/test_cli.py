@@ -192,3 +192,20 @@ def test_bench_reports_ratios():
     for key in ("raw_us_per_step", "plant_us_per_step", "closed_loop_us_per_step"):
         assert out[key] > 0
     assert out["plant_vs_raw"] == pytest.approx(out["plant_us_per_step"] / out["raw_us_per_step"])
+
+
+def test_human_motion_is_selectable(tmp_path, capsys):
+    """--human picks the intent model; the config records it and q_h follows it exactly
+    (SumOfSines starts at its 0.4 rad offset with 0.25·2π·0.15 + 0.1·2π·0.4 rad/s)."""
+    out = tmp_path / "h"
+    code, _, _ = _run(["run", "--experiment", "set2", "--human", "sum_of_sines", "--duration", "1",
+                       "--no-rrd", "--out", str(out)], capsys)  # fmt: skip
+    assert code == 0
+    res = json.loads((out / "result.json").read_text())
+    assert res["config"]["human_kind"] == "sum_of_sines" and res["config"]["human"]["kind"] == "sum_of_sines"
+    qh = read_timeseries_csv(out / "timeseries.csv")["qh_rad"]
+    v0 = 0.25 * 2 * np.pi * 0.15 + 0.1 * 2 * np.pi * 0.4
+    assert qh[0] == pytest.approx(0.4, abs=1e-12)
+    assert (qh[1] - qh[0]) / 0.01 == pytest.approx(v0, rel=1e-2)
+    code, _, err = _run(["run", "--experiment", "set2", "--human", "dance", "--out", str(out)], capsys)
+    assert code == 2 and "invalid choice: 'dance'" in err
