@@ -83,17 +83,16 @@ def cold_startup_seconds() -> float:
         return startup_seconds(_STARTUP_FAST, 1, env={**os.environ, "NUMBA_CACHE_DIR": cache})
 
 
-def _sweep(n_runs: int, duration_s: float) -> tuple[float, float, str]:
-    """Sweep throughput [runs/s] with 1 and 2 workers, or NaN and the reason."""
+def _sweep(n_runs: int, duration_s: float) -> tuple[float, float, float, str]:
+    """Steady-state sweep throughput [runs/s] with 1 and 2 workers and the 2-worker pool
+    start-up [s], or NaN and the reason."""
     try:
         from .sweep import sweep_throughput
     except (ImportError, AttributeError) as exc:
-        return math.nan, math.nan, f"exo_mj.sweep.sweep_throughput unavailable ({exc})"
-    rates = []
-    for workers in (1, 2):
-        r = sweep_throughput(n_runs, duration_s, workers)
-        rates.append(float(r["runs_per_s"] if isinstance(r, dict) else r))
-    return rates[0], rates[1], "ok"
+        return math.nan, math.nan, math.nan, f"exo_mj.sweep.sweep_throughput unavailable ({exc})"
+    one, _ = sweep_throughput(n_runs, duration_s, 1)
+    two, startup = sweep_throughput(n_runs, duration_s, 2)
+    return one, two, startup, "ok"
 
 
 def run_bench(
@@ -102,7 +101,7 @@ def run_bench(
     repeats: int = 3,
     *,
     startup: bool = True,
-    sweep_runs: int = 4,
+    sweep_runs: int = 8,
     sweep_duration_s: float | None = None,
 ) -> dict[str, float | int | str]:
     """Measure the plant and the loop (see the module docstring).
@@ -178,9 +177,10 @@ def run_bench(
         out["startup_fast_extra_s"] = out["startup_s"] - out["startup_python_s"]
         out["startup_cold_s"] = cold_startup_seconds() if fast else out["startup_python_s"]
     if sweep_runs > 0:
-        one, two, note = _sweep(sweep_runs, seconds if sweep_duration_s is None else sweep_duration_s)
+        one, two, pool_s, note = _sweep(sweep_runs, seconds if sweep_duration_s is None else sweep_duration_s)
         out["sweep_runs_per_s_1_worker"] = one
         out["sweep_runs_per_s_2_workers"] = two
+        out["sweep_pool_startup_s"] = pool_s
         out["sweep_speedup_2_workers"] = two / one if one > 0 else math.nan
         out["sweep_note"] = note
     return out

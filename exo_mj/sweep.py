@@ -545,7 +545,10 @@ class LocalExecutor:
     """
 
     def __init__(self, workers: int | None = None) -> None:
+        from .workers import single_threaded_workers
+
         self.workers = _check_workers(workers)
+        single_threaded_workers()
         self._pool = ProcessPoolExecutor(
             max_workers=self.workers, mp_context=mp.get_context("spawn"), initializer=_ignore_sigint
         )
@@ -986,20 +989,42 @@ def render_summary(res: SweepResult) -> str:
 # --------------------------------------------------------------------------- benchmark
 
 
-def sweep_throughput(n_runs: int, duration_s: float, workers: int) -> float:
-    """Runs per second of a Set3 FARC+C3 sweep over ``n_runs`` human seeds on ``workers`` processes.
+def _warm_worker(duration_s: float) -> float:
+    """Worker warm-up: import, load the model, compile/load the native plugin, simulate briefly."""
+    from .experiments import configure
+    from .runner import build_experiment
+    from .sim import simulate
 
-    Wall time of the whole :func:`run_sweep` call, so it includes starting the process pool
-    (spawn: a fresh interpreter importing MuJoCo per worker), as a user of ``exo-mj sweep`` sees it.
+    t0 = time.perf_counter()
+    cfg = configure("set3", duration_s=duration_s)
+    km, controller, human = build_experiment(cfg)
+    simulate(km, controller, human, duration_s=duration_s, record_poses=False)
+    return time.perf_counter() - t0
+
+
+def sweep_throughput(n_runs: int, duration_s: float, workers: int) -> tuple[float, float]:
+    """Steady-state runs per second of a Set3 FARC+C3 sweep over ``n_runs`` human seeds.
+
+    The process pool is started and every worker warmed up first (imports, model, native
+    plugin from numba's cache), then the whole :func:`run_sweep` call is timed — what a sweep
+    of many runs sees per run.  Returns (runs/s, pool start-up + warm-up wall time [s]); the
+    latter is paid once per sweep.
     """
     cfg = parse_sweep({
         "sweep": {"experiment": "set3", "duration_s": float(duration_s)},
         "grid": {"human_seed": list(range(int(n_runs)))},
     }, source="sweep_throughput")  # fmt: skip
+    t0 = time.perf_counter()
+    ex = LocalExecutor(workers)
+    # As many concurrent warm-ups as workers, so that every worker process is started.
+    for fut in [ex.submit(_warm_worker, 0.5) for _ in range(ex.workers)]:
+        fut.result()
+    startup = time.perf_counter() - t0
     with tempfile.TemporaryDirectory(prefix="exo_mj_sweep_bench_") as d:
         t0 = time.perf_counter()
-        res = run_sweep(cfg, d, workers=workers, log=None)
+        res = run_sweep(cfg, d, executor=ex, log=None)
         wall = time.perf_counter() - t0
+    ex.close()
     if len(res.rows) != n_runs or res.failed:
         raise RuntimeError(f"throughput sweep did not complete: {len(res.rows)}/{n_runs} rows, {res.failed} failed")
-    return n_runs / wall
+    return n_runs / wall, startup

@@ -12,6 +12,7 @@ from typing import Any
 
 from .experiments import TABLE1, Table1Row, configure
 from .runner import RerunSink, prepare_out_dir, run_experiment
+from .workers import single_threaded_workers
 
 
 def _run_row(row: Table1Row, out_dir: str, model_path: str | None, duration_s: float | None, seed: int) -> dict:
@@ -76,6 +77,7 @@ def run_table1(
     done: dict[str, dict] = {}
     interrupted = False
     args = (str(out), None if model_path is None else str(model_path), duration_s, seed)
+    single_threaded_workers()
     with ProcessPoolExecutor(max_workers=min(n, len(TABLE1)), mp_context=mp.get_context("spawn")) as pool:
         futures = {pool.submit(_run_row, row, *args): row for row in TABLE1}
         try:

@@ -18,6 +18,7 @@ import time
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 
+from exo_mj.workers import single_threaded_workers
 from exo_mj.experiments import configure
 from exo_mj.params import ParameterError
 from exo_mj.record import read_timeseries_csv
@@ -52,6 +53,7 @@ def run_all(out: Path, duration_s: float | None, seed: int, workers: int) -> dic
     """All eight runs in a spawn-context process pool; name → result payload."""
     results: dict[str, dict] = {}
     t0 = time.perf_counter()
+    single_threaded_workers()
     with ProcessPoolExecutor(max_workers=min(workers, len(RUNS)), mp_context=mp.get_context("spawn")) as pool:
         futures = {pool.submit(_run, name, str(out), duration_s, seed): name for name in RUNS}
         for fut in as_completed(futures):
