@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -21,6 +22,43 @@ from .experiments import EXPERIMENTS, HIGH_LEVEL, HUMAN_MOTIONS, LOW_LEVEL
 
 
 EXIT_CODES = {"completed": 0, "failed": 1, "interrupted": 130}
+
+
+def _nonneg_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{value} must be >= 0")
+    return value
+
+
+def _pos_int(text: str) -> int:
+    value = _nonneg_int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"{value} must be >= 1")
+    return value
+
+
+def _pos_float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"{text} must be a finite number > 0")
+    return value
+
+
+def _gain(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    if not sep or not name:
+        raise argparse.ArgumentTypeError(f"{text!r} is not NAME=VALUE")
+    try:
+        return name.strip(), float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: {value!r} is not a number") from None
 
 
 class _Parser(argparse.ArgumentParser):
@@ -53,23 +91,26 @@ def build_parser() -> argparse.ArgumentParser:
     _add_model(run)
     run.add_argument("--payload-kg", type=float, default=None, help="payload mass [kg] (Set4 default 1.72)")
     run.add_argument("--duration", type=float, default=None, help="simulated time [s]")
-    run.add_argument("--seed", type=int, default=0, help="seed of the human motion and sensor noise")
+    run.add_argument("--seed", type=_nonneg_int, default=0, help="seed of the human motion and sensor noise")
     run.add_argument("--human", choices=HUMAN_MOTIONS, default="smooth_random",
                      help="human intent of Set2-4 (default smooth_random)")  # fmt: skip
+    run.add_argument("--gain", type=_gain, action="append", default=[], metavar="NAME=VALUE",
+                     help="controller override by field name, e.g. k1_per_s=15 or omega_f_rad_s=30 (repeatable)")  # fmt: skip
     run.add_argument("--out", type=Path, required=True, help="output directory")
     _add_rerun(run)
 
     t1 = sub.add_parser("table1", help="reproduce the paper's Table 1 (7 runs, in parallel)")
     _add_model(t1)
     t1.add_argument("--duration", type=float, default=None, help="simulated time per row [s]")
-    t1.add_argument("--seed", type=int, default=0)
-    t1.add_argument("--workers", type=int, default=None, help="parallel processes (default: CPU count)")
+    t1.add_argument("--seed", type=_nonneg_int, default=0)
+    t1.add_argument("--workers", type=_pos_int, default=None, help="parallel processes (default: CPU count)")
     t1.add_argument("--out", type=Path, required=True)
 
     rp = sub.add_parser("replay", help="open-loop run from a valve command CSV (t_s,u)")
     rp.add_argument("--valve", type=Path, required=True)
     _add_model(rp)
-    rp.add_argument("--duration", type=float, default=None)
+    rp.add_argument("--duration", type=_pos_float, default=None)
+    rp.add_argument("--detach-human", action="store_true", help="interface stiffness 0 (no human spring)")
     rp.add_argument("--out", type=Path, required=True)
     _add_rerun(rp)
 
@@ -83,7 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     bn = sub.add_parser("bench", help="measure µs per physics step: raw MuJoCo vs plant vs closed loop")
     _add_model(bn)
-    bn.add_argument("--seconds", type=float, default=5.0, help="simulated seconds per measurement")
+    bn.add_argument("--seconds", type=_pos_float, default=5.0, help="simulated seconds per measurement")
     bn.add_argument("--json", type=Path, default=None, help="also write the numbers as JSON")
     return ap
 
@@ -100,6 +141,8 @@ def _report(result: dict) -> int:
         f"{result['status']}: f_hm_nrms = {m['f_hm_nrms']:.4g} N*m*s/rad, f_hm_rms = {m['f_hm_rms']:.4g} N*m, "
         f"track_err_rms = {m['track_err_rms_rad']:.3g} rad -> {result['outputs']['timeseries']}"
     )
+    for w in result.get("warnings", []):
+        print(f"exo-mj: warning: {w}", file=sys.stderr)
     if result["status"] != "completed":
         print(f"exo-mj: {result['status']}: {result['message']} (partial outputs written)", file=sys.stderr)
     return EXIT_CODES[result["status"]]
@@ -121,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
                 duration_s=args.duration, seed=args.seed, human_kind=args.human,
             )  # fmt: skip
             res = run_experiment(
-                cfg, out_dir=args.out, model_path=args.model, sink=_sink(args),
+                cfg, out_dir=args.out, model_path=args.model, sink=_sink(args), gains=dict(args.gain),
                 progress=stderr_progress(f"{cfg.experiment}"),
             )  # fmt: skip
             return _report(res)
@@ -129,7 +172,8 @@ def main(argv: list[str] | None = None) -> int:
             from .runner import run_replay
 
             return _report(run_replay(args.valve, out_dir=args.out, model_path=args.model,
-                                      duration_s=args.duration, sink=_sink(args)))  # fmt: skip
+                                      duration_s=args.duration, sink=_sink(args),
+                                      detach_human=args.detach_human))  # fmt: skip
         if args.command == "table1":
             from .table1 import run_table1
 
@@ -146,14 +190,17 @@ def main(argv: list[str] | None = None) -> int:
             return res.exit_code
         if args.command == "bench":
             from .bench import run_bench
+            from .runner import prepare_out_dir
 
+            if args.json:
+                prepare_out_dir(args.json.resolve().parent)
             out = run_bench(model_path=args.model, seconds=args.seconds)
             for k, v in out.items():
                 print(f"{k:>28s}: {v:.4g}" if isinstance(v, float) else f"{k:>28s}: {v}")
             if args.json:
                 args.json.write_text(json.dumps(out, indent=2, sort_keys=True))
             return 0
-    except (ModelError, ParameterError, OutputError) as exc:
+    except (ModelError, ParameterError, OutputError, ValueError) as exc:  # ValueError: bad controller override
         print(f"exo-mj: error: {' '.join(str(exc).split())}", file=sys.stderr)  # one line
         return 2
     except KeyboardInterrupt:

@@ -13,6 +13,7 @@ payload.  Speeds are like the paper's Figs. 6 and 9 (a few tenths of a rad/s).
 
 from __future__ import annotations
 
+import math
 from dataclasses import asdict, dataclass, field
 
 from .human import PointToPoint, SmoothRandom, SumOfSines
@@ -26,6 +27,8 @@ LOW_LEVEL = ("c1", "c2", "c3")
 SET1_REFERENCE = PointToPoint(waypoints_rad=(0.0, 0.5), v_max_rad_s=0.1, a_max_rad_s2=0.3, dwell_s=1.0)
 #: Payload of the paper's Set4 [kg].
 SET4_PAYLOAD_KG = 1.72
+#: Longest run [s]: one hour at 100 Hz is 360 000 samples (≈ 160 MB of buffers).
+MAX_DURATION_S = 3600.0
 DEFAULT_DURATION_S = {"set1": 25.0, "set2": 40.0, "set3": 40.0, "set4": 40.0}
 _DEFAULTS = {  # experiment: (high, low, payload)
     "set1": (None, "c3", 0.0),
@@ -83,8 +86,10 @@ def configure(
     if payload_kg is not None and not payload_kg >= 0:
         raise ParameterError(f"payload {payload_kg!r} kg is invalid; it must be >= 0 kg")
     duration = DEFAULT_DURATION_S[experiment] if duration_s is None else float(duration_s)
-    if not duration > 0:
-        raise ParameterError(f"duration {duration_s!r} s is invalid; it must be > 0 s")
+    if not (math.isfinite(duration) and 0 < duration <= MAX_DURATION_S):
+        raise ParameterError(f"duration {duration_s!r} s is invalid; it must be > 0 s and <= {MAX_DURATION_S:g} s")
+    if experiment == "set1" and human_kind != "smooth_random":
+        raise ParameterError("set1 detaches the human; it takes no --human motion")
     if human_kind not in HUMAN_MOTIONS:
         raise ParameterError(f"unknown human motion {human_kind!r}; valid: {', '.join(HUMAN_MOTIONS)}")
     if experiment == "set1":
@@ -103,15 +108,18 @@ def human_motion(seed: int, duration_s: float, kind: str = "smooth_random") -> S
     """The human intent of Set2–Set4.
 
     * ``smooth_random`` (default): seeded band-limited motion, 0.15 rad/s rms, 0.4 Hz band,
-      around 0.4 rad, peaks ≈ 0.45 rad/s — a person moving the shank by hand;
-    * ``sum_of_sines``: 0.25 rad at 0.15 Hz plus 0.1 rad at 0.4 Hz around 0.4 rad (peak
-      0.49 rad/s), deterministic;
+      around 0.4 rad, peaks ≈ 0.4 rad/s — a person moving the shank by hand;
+    * ``sum_of_sines``: 0.25 rad at 0.15 Hz plus 0.1 rad at 0.4 Hz, starting at rest at
+      0.4 rad (peak 0.49 rad/s), deterministic;
     * ``point_to_point``: rest-to-rest 0.2 ↔ 0.6 rad at 0.3 rad/s, 0.6 rad/s², 1 s dwells.
     """
     if kind == "smooth_random":
         return SmoothRandom(seed=seed, duration_s=duration_s)
     if kind == "sum_of_sines":
-        return SumOfSines(amplitudes_rad=(0.25, 0.1), frequencies_hz=(0.15, 0.4), phases_rad=(0.0, 0.0), offset_rad=0.4)
+        # Phases π/2: starts at rest (q̇_h(0) = 0) at the offset, then swings down.
+        half_pi = math.pi / 2
+        return SumOfSines(amplitudes_rad=(0.25, 0.1), frequencies_hz=(0.15, 0.4), phases_rad=(half_pi, half_pi),
+                          offset_rad=0.4)  # fmt: skip
     if kind == "point_to_point":
         return PointToPoint(waypoints_rad=(0.2, 0.6), v_max_rad_s=0.3, a_max_rad_s2=0.6, dwell_s=1.0)
     raise ParameterError(f"unknown human motion {kind!r}; valid: {', '.join(HUMAN_MOTIONS)}")

@@ -144,15 +144,20 @@ class SumOfSines:
         return {"kind": "sum_of_sines", **asdict(self)}
 
 
+#: Window over which SmoothRandom is scaled [s] (the Table 1 run length).
+SCALING_WINDOW_S = 40.0
+
+
 @dataclass(frozen=True)
 class SmoothRandom:
     """Band-limited random motion, like a person moving the shank by hand.
 
     Knots every 1/(2·bandwidth_hz) seconds are drawn uniformly in ``center ± amplitude``; a
     C² cubic spline through them (zero slope at both ends, first knot at ``center``) is scaled
-    so that its rms speed over ``duration_s`` equals ``rms_speed_rad_s`` unless that would
-    exceed ``max_amplitude_rad``, in which case the amplitude wins.  Deterministic given
-    ``seed``.
+    so that its rms speed over the first SCALING_WINDOW_S = 40 s equals ``rms_speed_rad_s``
+    unless that would exceed ``max_amplitude_rad`` there, in which case the amplitude wins.
+    Deterministic given ``seed``, and independent of ``duration_s`` over the first 40 s: a
+    short run sees exactly the start of a long one.
     """
 
     seed: int = 0
@@ -170,12 +175,15 @@ class SmoothRandom:
         _require(self.max_amplitude_rad > 0, "SmoothRandom max_amplitude_rad must be > 0")
         rng = np.random.default_rng(self.seed)
         dt_k = 0.5 / self.bandwidth_hz
-        n = int(math.ceil(self.duration_s / dt_k)) + 2
+        # Knots over at least the scaling window, so that a shorter run is the exact prefix
+        # of a longer one with the same seed (the scale never depends on duration_s).
+        horizon = max(self.duration_s, SCALING_WINDOW_S)
+        n = int(math.ceil(horizon / dt_k)) + 2
         tk = np.arange(n) * dt_k
         yk = rng.uniform(-1.0, 1.0, n)
         yk[0] = 0.0
         unit = CubicSpline(tk, yk, bc_type="clamped")
-        tt = np.linspace(0.0, self.duration_s, 2001)
+        tt = np.linspace(0.0, SCALING_WINDOW_S, 4001)
         rms_v = float(np.sqrt(np.mean(unit(tt, 1) ** 2)))
         peak = float(np.max(np.abs(unit(tt))))
         scale = min(self.rms_speed_rad_s / rms_v, self.max_amplitude_rad / peak)

@@ -353,7 +353,8 @@ def eq1_rhs(
     """
     q, qd, p1, p2 = y
     prm = param_vector(hp)
-    xv = spool_step_kernel(0.0, u_of_t(t_s), 0.0, prm)
+    lim = hp.valve_limit
+    xv = min(max(u_of_t(t_s), -lim), lim)  # ideal valve: x_v = sat(u), whatever the spool bandwidth
     p1e = max(p1, hp.cavitation_pa)
     p2e = max(p2, hp.cavitation_pa)
     p1d, p2d = pressure_rates_kernel(q, qd, xv, p1e, p2e, prm)

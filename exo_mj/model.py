@@ -66,6 +66,12 @@ class KneeExoModel:
     edits: dict[str, Any]
 
     @property
+    def q_range_rad(self) -> tuple[float, float]:
+        """Knee joint range (end stops) [rad]."""
+        lo, hi = self.model.jnt_range[self.model.dof_jntid[self.knee_dof]]
+        return float(lo), float(hi)
+
+    @property
     def dt_s(self) -> float:
         return float(self.model.opt.timestep)
 
@@ -233,6 +239,13 @@ def validate(model: mujoco.MjModel, path: Path, sha: str, edits: dict[str, Any])
             f"MuJoCo's one-step activation update (got {mujoco.mjtIntegrator(model.opt.integrator).name})"
         )
 
+    # f_hm is computed as K·(q_h − q): the interface must be a pure linear spring at zero length.
+    if np.ravel(model.tendon_lengthspring[hmi])[:2].any() or np.ravel(model.tendon_damping)[hmi] != 0.0:
+        raise ModelError(
+            "tendon 'hmi' must be a pure spring with springlength 0 and damping 0 "
+            "(the interaction torque is taken as K*(q_h - q))"
+        )
+    _check_hmi_coupling(model, knee, human, hmi)
     hyd = hydraulics_from_model(model)
     lo, hi = (float(x) for x in model.jnt_range[knee])
     if not model.jnt_limited[knee]:
@@ -275,6 +288,17 @@ def validate(model: mujoco.MjModel, path: Path, sha: str, edits: dict[str, Any])
         sensor_adr=sensor_adr,
         edits=edits,
     )
+
+
+def _check_hmi_coupling(model: mujoco.MjModel, knee: int, human: int, hmi: int) -> None:
+    """The tendon must measure q_h − q (coefficient +1 on human_knee, −1 on knee)."""
+    data = mujoco.MjData(model)
+    data.qpos[model.jnt_qposadr[knee]] = 0.1
+    data.qpos[model.jnt_qposadr[human]] = 0.3
+    mujoco.mj_kinematics(model, data)
+    mujoco.mj_tendon(model, data)
+    if abs(float(data.ten_length[hmi]) - 0.2) > 1e-12:
+        raise ModelError("tendon 'hmi' must be <fixed> with coef 1 on joint human_knee and -1 on joint knee")
 
 
 def _mechanics(model, knee: int, hmi: int, body_ids, hyd: HydraulicParams) -> MechanicalSummary:

@@ -8,6 +8,7 @@ interrupted still writes all three from the rows it has, with ``"status"`` sayin
 from __future__ import annotations
 
 import csv
+import io
 import math
 import platform
 import sys
@@ -54,6 +55,23 @@ class RerunSink:
 
     def file_path(self, out_dir: Path) -> Path:
         return self.rrd_path if self.rrd_path is not None else out_dir / "run.rrd"
+
+    def check(self, out_dir: Path) -> None:
+        """Fail before simulating if the recording file cannot be written."""
+        if self.enabled and not (self.spawn or self.connect_url):
+            prepare_out_dir(self.file_path(out_dir).resolve().parent)
+
+
+def plausibility_warnings(metrics: dict[str, float]) -> list[str]:
+    """Signs that a run that completed is not a meaningful experiment."""
+    out = []
+    if metrics.get("valve_saturated_fraction", 0.0) > 0.2:
+        out.append(f"the valve saturated {100 * metrics['valve_saturated_fraction']:.0f} % of the time")
+    if metrics.get("cavitation_fraction", 0.0) > 0.05:
+        out.append(f"a chamber sat at the cavitation floor {100 * metrics['cavitation_fraction']:.0f} % of the time")
+    if metrics.get("end_stop_fraction", 0.0) > 0.05:
+        out.append(f"the knee was at an end stop {100 * metrics['end_stop_fraction']:.0f} % of the time")
+    return out
 
 
 def prepare_out_dir(out_dir: str | Path) -> Path:
@@ -102,6 +120,7 @@ def write_outputs(
             rrd_info["error"] = f"{type(exc).__name__}: {exc}"
             if status == "completed":
                 status, message = "failed", f"writing the Rerun recording failed: {exc}"
+    metrics = run_metrics(traj, km.hyd.valve_limit, km.hyd.cavitation_pa, km.q_range_rad)
     payload = {
         "schema": SCHEMA,
         "command": command,
@@ -110,7 +129,8 @@ def write_outputs(
         "model": {"path": str(km.path), "sha256": km.sha256, "edits": km.edits},
         "config": config,
         "controller": controller_config,
-        "metrics": run_metrics(traj, km.hyd.valve_limit),
+        "metrics": metrics,
+        "warnings": plausibility_warnings(metrics),
         "plant": km.plant_dict(),
         "outputs": {"timeseries": str(csv_path), "rerun": rrd_info},
         "run": {
@@ -161,7 +181,9 @@ def build_experiment(
         controller = make_controller(None, cfg.low, hyd, reference=set1_reference, sample_time_s=ts, **(gains or {}))
         human = Hold(set1_reference(0.0)[0])
     else:
-        controller = make_controller(cfg.high, cfg.low, hyd, sample_time_s=ts, **(gains or {}))
+        lo, hi = km.q_range_rad  # α1 beyond the end stops cannot be tracked
+        controller = make_controller(cfg.high, cfg.low, hyd, sample_time_s=ts,
+                                     **{"alpha1_min_rad": lo, "alpha1_max_rad": hi, **(gains or {})})  # fmt: skip
         human = human_motion(cfg.seed, cfg.duration_s, cfg.human_kind)
     return km, controller, human
 
@@ -175,10 +197,15 @@ def run_experiment(
     sensors: SensorParams = SensorParams(),
     command: str = "run",
     progress: Callable[[float], None] | None = None,
+    gains: dict[str, float] | None = None,
 ) -> dict[str, Any]:
-    """Simulate one experiment configuration and write its outputs to ``out_dir``."""
+    """Simulate one experiment configuration and write its outputs to ``out_dir``.
+
+    ``gains``: controller overrides by field name (exo_mj.control.make_controller).
+    """
     out = prepare_out_dir(out_dir)
-    km, controller, human = build_experiment(cfg, model_path=model_path, sensors=sensors)
+    sink.check(out)
+    km, controller, human = build_experiment(cfg, model_path=model_path, sensors=sensors, gains=gains)
     res = simulate(km, controller, human, duration_s=cfg.duration_s, sensors=sensors, seed=cfg.seed, progress=progress)
     name = f"{cfg.experiment} {(cfg.high + '+') if cfg.high else ''}{cfg.low}"
     return write_outputs(
@@ -209,21 +236,24 @@ class ValveReplay:
         p = Path(path)
         if not p.is_file():
             raise ParameterError(f"valve file not found: {p}")
-        with p.open(newline="") as fh:
-            reader = csv.reader(fh)
-            header = [h.strip() for h in next(reader, [])]
-            if "t_s" not in header or "u" not in header:
-                raise ParameterError(f"valve file {p} needs a header with columns t_s,u (got {header})")
-            it, iu = header.index("t_s"), header.index("u")
-            t, u = [], []
-            for lineno, row in enumerate(reader, start=2):
-                if not row:
-                    continue
-                try:
-                    t.append(float(row[it]))
-                    u.append(float(row[iu]))
-                except (ValueError, IndexError):
-                    raise ParameterError(f"valve file {p} line {lineno}: cannot read t_s,u from {row}") from None
+        try:
+            text = p.read_bytes().decode("utf-8-sig")  # -sig: spreadsheet programs write a BOM
+        except UnicodeDecodeError as exc:
+            raise ParameterError(f"valve file {p} is not UTF-8 text: {exc.reason} at byte {exc.start}") from None
+        reader = csv.reader(io.StringIO(text, newline=""))
+        header = [h.strip() for h in next(reader, [])]
+        if "t_s" not in header or "u" not in header:
+            raise ParameterError(f"valve file {p} needs a header with columns t_s,u (got {header})")
+        it, iu = header.index("t_s"), header.index("u")
+        t, u = [], []
+        for lineno, row in enumerate(reader, start=2):
+            if not row:
+                continue
+            try:
+                t.append(float(row[it]))
+                u.append(float(row[iu]))
+            except (ValueError, IndexError):
+                raise ParameterError(f"valve file {p} line {lineno}: cannot read t_s,u from {row}") from None
         t_arr, u_arr = np.array(t), np.array(u)
         if t_arr.size == 0:
             raise ParameterError(f"valve file {p} has no samples")
@@ -256,24 +286,28 @@ def run_replay(
     sink: RerunSink = RerunSink(),
     sensors: SensorParams = SensorParams(),
     seed: int = 0,
+    detach_human: bool = False,
 ) -> dict[str, Any]:
     """Open-loop run driven by a valve CSV.
 
     Knee and human start at the angles of keyframe ``home`` (edit it to start elsewhere) and
-    the human holds that posture; the pressures start at the static holding values.
+    the human holds that posture (``detach_human``: no human spring at all); the pressures
+    start at the static holding values.
     """
     out = prepare_out_dir(out_dir)
+    sink.check(out)
     replay = ValveReplay.from_csv(valve_csv)
     duration = float(replay.t_s[-1]) + sensors.sample_time_s if duration_s is None else float(duration_s)
-    if not (math.isfinite(duration) and duration > 0):
-        raise ParameterError(f"duration {duration_s!r} s is invalid; it must be > 0 s")
-    km = load_model(model_path)
+    if not (math.isfinite(duration) and 0 < duration <= 3600.0):
+        raise ParameterError(f"duration {duration_s!r} s is invalid; it must be > 0 s and <= 3600 s")
+    km = load_model(model_path, interface_stiffness_nm_rad=0.0 if detach_human else None)
     key_qpos = km.model.key_qpos[km.key_home]
     q0, qh0 = float(key_qpos[km.knee_qpos]), float(key_qpos[km.human_qpos])
     res = simulate(km, replay, Hold(qh0), duration_s=duration, sensors=sensors, seed=seed, q0_rad=q0)
     return write_outputs(
         command="replay",
         config={"valve": str(valve_csv), "duration_s": duration, "seed": seed, "q0_rad": q0, "qh0_rad": qh0,
+                "detach_human": detach_human,
                 "sensors": sensors.__dict__.copy()},  # fmt: skip
         km=km,
         controller_config=replay.config_dict(),

@@ -121,8 +121,8 @@ def simulate(
         record_poses: also record body/site poses for the 3D view.
         progress: called with the fraction done, about 100 times per run.
     """
-    if not (isinstance(duration_s, (int, float)) and math.isfinite(duration_s) and duration_s > 0):
-        raise ParameterError(f"duration_s = {duration_s!r} must be a finite number > 0")
+    if not (isinstance(duration_s, (int, float)) and math.isfinite(duration_s) and 0 < duration_s <= 3600.0):
+        raise ParameterError(f"duration_s = {duration_s!r} must be a number in (0, 3600] s")
     ts = sensors.sample_time_s
     nsub = substeps_per_sample(km, ts)
     n_ticks = int(round(duration_s / ts))

@@ -56,12 +56,16 @@ PLANT_PARAMS: tuple[str, ...] = ("payload_kg", "interface_stiffness_nm_rad", "va
 #: Keys of exo_mj.metrics.run_metrics → results.csv column ("duration_s" is taken by the config).
 METRIC_COLUMNS: dict[str, str] = {
     "f_hm_nrms": "f_hm_nrms",
+    "f_hm_nrms_human": "f_hm_nrms_human",
+    "qdot_err_rms": "qdot_err_rms",
     "f_hm_rms": "f_hm_rms",
     "qdot_rms": "qdot_rms",
     "f_hm_max_abs": "f_hm_max_abs",
     "track_err_rms_rad": "track_err_rms_rad",
     "track_err_max_rad": "track_err_max_rad",
     "valve_saturated_fraction": "valve_saturated_fraction",
+    "cavitation_fraction": "cavitation_fraction",
+    "end_stop_fraction": "end_stop_fraction",
     "duration_s": "simulated_s",
     "final_theta_hat_1": "final_theta_hat_1",
     "final_theta_hat_2": "final_theta_hat_2",
@@ -494,7 +498,7 @@ def run_one(params: Mapping[str, Any], model_path: str | None = None, save_dir: 
                 status, message = payload["status"], payload["message"]
         from .metrics import run_metrics
 
-        metrics = run_metrics(res.trajectory, km.hyd.valve_limit)
+        metrics = run_metrics(res.trajectory, km.hyd.valve_limit, km.hyd.cavitation_pa, km.q_range_rad)
         row.update({METRIC_COLUMNS[k]: v for k, v in metrics.items() if k in METRIC_COLUMNS})
         row.update(status=status, error="" if status == "completed" else message, wall_time_s=res.wall_time_s)
     except Exception as exc:  # a bad value for this run: record it, the sweep goes on

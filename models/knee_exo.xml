@@ -54,17 +54,20 @@
          and kq2 = kq1*A2/A1 (matched, symmetric-flow spool). [m^3/s per unit u per sqrt(Pa)] -->
     <numeric name="hyd_flow_gain_1" data="1.7359380963850853e-08"/>
     <numeric name="hyd_flow_gain_2" data="6.248714153442176e-09"/>
-    <!-- Internal (cross-piston) leakage of a serviceable piston seal: 1e-13 m^3/(s*Pa), i.e.
-         0.024 L/min at 4 MPa across the piston. -->
-    <numeric name="hyd_leakage_m3_s_pa" data="1.0e-13"/>
-    <!-- Valve null leakage, a laminar conductance on each metering edge (P->A, A->T, P->B, B->T).
-         A zero-lap valve with no leakage leaves the oil-column mode almost undamped (zeta ~ 0.01)
-         and every controller of the paper excites it (NOTES §2).  2e-12 m^3/(s*Pa) per edge
-         (0.55 L/min tare flow at 4.6 MPa, the order quoted for small servo valves) gives
-         zeta ~ 0.3 at null, holds both chambers near (Ps+Pr)/2 and, unlike the same amount of
-         cross-piston leakage, neither lets a held load sink nor lets the meter-in chamber
-         cavitate when the load overruns. -->
-    <numeric name="hyd_null_leakage_m3_s_pa" data="2.0e-12"/>
+    <!-- Leakage.  A zero-lap valve with no leakage leaves the oil-column mode almost undamped
+         (zeta ~ 0.01) and every controller of the paper excites it (NOTES §2); real cylinders
+         and valves leak, and that leakage is what damps the mode here.  Two paths, 1e-12
+         m^3/(s*Pa) each (chosen on damping, cavitation and stability grounds, not on Table 1;
+         README "Leakage"):
+         * internal (cross-piston) leakage, chamber 1 <-> 2: 0.06 L/min at 1 MPa across the piston;
+         * valve null leakage, a laminar conductance on each metering edge P->A, A->T, P->B, B->T:
+           0.27 L/min tare flow at 4.6 MPa, ~17 % of this small valve's rated flow.
+         Cross-piston leakage alone (2e-12, NOTES) lets the meter-in chamber cavitate when the
+         load overruns; null leakage alone (2e-12 per edge) biases the valve more.  Note that
+         at a centred spool null leakage drives both chambers to (Ps+Pr)/2, so the single-rod
+         cylinder pushes with -h*(A1-A2)*(Ps+Pr)/2 = -23 N*m: holding still needs a valve bias. -->
+    <numeric name="hyd_leakage_m3_s_pa" data="1.0e-12"/>
+    <numeric name="hyd_null_leakage_m3_s_pa" data="1.0e-12"/>
     <!-- Laminar region of the orifice: flow ~ dP/sqrt(dP_lam) for |dP| << dP_lam, so dQ/dP stays
          finite at dP = 0 (as Simscape Fluids / Modelica orifices do).  5e4 Pa ~ 1 % of Ps. -->
     <numeric name="hyd_laminar_dp_pa" data="5.0e4"/>

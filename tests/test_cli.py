@@ -196,7 +196,7 @@ def test_bench_reports_ratios():
 
 def test_human_motion_is_selectable(tmp_path, capsys):
     """--human picks the intent model; the config records it and q_h follows it exactly
-    (SumOfSines starts at its 0.4 rad offset with 0.25·2π·0.15 + 0.1·2π·0.4 rad/s)."""
+    (the sum of sines starts at rest at 0.4 rad: q_h(0.01) − q_h(0) = Σ A·(cos ωt − 1))."""
     out = tmp_path / "h"
     code, _, _ = _run(["run", "--experiment", "set2", "--human", "sum_of_sines", "--duration", "1",
                        "--no-rrd", "--out", str(out)], capsys)  # fmt: skip
@@ -204,8 +204,8 @@ def test_human_motion_is_selectable(tmp_path, capsys):
     res = json.loads((out / "result.json").read_text())
     assert res["config"]["human_kind"] == "sum_of_sines" and res["config"]["human"]["kind"] == "sum_of_sines"
     qh = read_timeseries_csv(out / "timeseries.csv")["qh_rad"]
-    v0 = 0.25 * 2 * np.pi * 0.15 + 0.1 * 2 * np.pi * 0.4
+    dq = sum(a * (np.cos(2 * np.pi * f * 0.01) - 1) for a, f in ((0.25, 0.15), (0.1, 0.4)))
     assert qh[0] == pytest.approx(0.4, abs=1e-12)
-    assert (qh[1] - qh[0]) / 0.01 == pytest.approx(v0, rel=1e-2)
+    assert qh[1] - qh[0] == pytest.approx(dq, rel=1e-9)
     code, _, err = _run(["run", "--experiment", "set2", "--human", "dance", "--out", str(out)], capsys)
     assert code == 2 and "invalid choice: 'dance'" in err

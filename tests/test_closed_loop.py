@@ -45,7 +45,7 @@ def test_set1_tracking_is_bounded_and_small(set1_runs, low):
 
 def test_set1_adaptation_beats_deterministic_robust(set1_runs):
     """C3 removes the constant part of the lumped disturbance that C2 leaves: its rms error
-    must be at least 3× smaller (measured ≈ 7×)."""
+    must be at least 3× smaller (measured ≈ 12× over one 12.7 s cycle)."""
     assert set1_runs["c3"]["track_err_rms_rad"] * 3 < set1_runs["c2"]["track_err_rms_rad"]
 
 
@@ -106,3 +106,38 @@ def test_fdrc_steady_ramp_force_matches_analysis():
     late = tr["t_s"] > 5.0
     expected = ctrl.force_loop.theta1_min_nm_rad * v / ctrl.force_loop.k1_per_s
     assert np.mean(tr["f_hm"][late]) == pytest.approx(expected, rel=0.03)
+
+
+def test_force_loop_holds_estimates_and_clamps_reference():
+    """Anti-windup: with adapt=False (the cascade passes it while the valve saturates) β̂ is
+    held exactly; α1 never leaves [alpha1_min_rad, alpha1_max_rad] however large z1 grows."""
+    from exo_mj.control import ForceLoop, NominalModel
+
+    km = load_model()
+    loop = ForceLoop(NominalModel.from_hydraulics(km.hyd), alpha1_min_rad=-0.6, alpha1_max_rad=1.5)
+    state = loop.initial_state(0.4, 0.0)
+    held, out = loop.step(state, 0.0, 500.0, adapt=False)
+    assert held.theta_hat == state.theta_hat
+    moved, _ = loop.step(state, 0.0, 500.0, adapt=True)
+    assert moved.theta_hat[1] != state.theta_hat[1]
+    assert out.alpha1_rad == 1.5
+    assert loop.step(state, 0.0, -500.0)[1].alpha1_rad == -0.6
+
+
+@pytest.mark.parametrize("payload_kg, stable", [(1.72, True), (2.2, True), (3.0, False)])
+def test_payload_stability_limit_of_the_paper_gains(payload_kg, stable):
+    """FARC+C3 with the paper's gains, human holding still at 0.4 rad: bounded and calm with
+    the paper's 1.72 kg and at 2.2 kg (joint velocity rms after 2 s < 0.1 rad/s: encoder-count
+    chatter is ≈ 0.05 rad/s), but a limit cycle with valve saturation at 3 kg — the stability
+    limit the README reports (between 2.2 and 2.6 kg).  Guards both the margin and its report."""
+    from exo_mj.experiments import configure
+    from exo_mj.runner import build_experiment
+
+    km, ctrl, _ = build_experiment(configure("set3", payload_kg=payload_kg, duration_s=6.0))
+    tr = simulate(km, ctrl, Hold(0.4), duration_s=6.0, record_poses=False).trajectory
+    late = tr["t_s"] > 2.0
+    v_rms = float(np.sqrt(np.mean(tr["qdot_rad_s"][late] ** 2)))
+    if stable:
+        assert v_rms < 0.1
+    else:
+        assert v_rms > 0.3

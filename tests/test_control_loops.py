@@ -76,7 +76,7 @@ def test_force_loop_bumpless_start():
     _, out = loop.step(state, 0.0, 0.0)
     assert out.alpha1_rad == pytest.approx(0.4, rel=1e-15)
     assert loop.initial_state(0.3, 1.5).theta_hat[1] == 45.0 * 0.3 + 1.5
-    assert loop.initial_state(2.0, 0.0).theta_hat[1] == loop.theta2_max_nm
+    assert loop.initial_state(3.0, 0.0).theta_hat[1] == loop.theta2_max_nm  # 45·3 > 100: clipped
 
 
 def test_c1_is_eq25():

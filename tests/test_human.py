@@ -31,18 +31,21 @@ def test_velocity_is_the_derivative_of_position(motion):
 
 
 def test_smooth_random_is_seeded_and_scaled():
-    """Same seed → identical; the rms speed equals the request (1e-3 relative: it is scaled on a
-    2001-point grid and checked on a finer one) unless the amplitude bound wins; starts at rest
-    at the centre."""
-    a, b, c = (SmoothRandom(seed=s, duration_s=30.0) for s in (1, 1, 2))
-    t = np.linspace(0.0, 30.0, 30001)
+    """Same seed → identical; over the 40 s scaling window the rms speed equals the request
+    (1e-3 relative: scaled on a 4001-point grid, checked on a finer one) — for these seeds the
+    amplitude bound does not bind, which the test asserts; starts at rest at the centre; a
+    shorter run is the exact prefix of a longer one."""
+    a, b, c = (SmoothRandom(seed=s, duration_s=40.0) for s in (1, 1, 2))
+    t = np.linspace(0.0, 40.0, 40001)
     qa, va = a(t)
     assert np.array_equal(qa, b(t)[0]) and not np.array_equal(qa, c(t)[0])
     assert qa[0] == pytest.approx(a.center_rad, abs=1e-12) and va[0] == pytest.approx(0.0, abs=1e-12)
     peak = np.max(np.abs(qa - a.center_rad))
-    if peak < a.max_amplitude_rad - 1e-9:
-        assert np.sqrt(np.mean(va**2)) == pytest.approx(a.rms_speed_rad_s, rel=1e-3)
-    assert peak <= a.max_amplitude_rad + 1e-9
+    assert peak < a.max_amplitude_rad - 1e-6, "amplitude bound binds: pick another seed"
+    assert np.sqrt(np.mean(va**2)) == pytest.approx(a.rms_speed_rad_s, rel=1e-3)
+    short = SmoothRandom(seed=1, duration_s=5.0)
+    t5 = t[t <= 5.0]
+    np.testing.assert_array_equal(short(t5)[0], a(t5)[0])
 
 
 def test_make_motion_names_and_errors():

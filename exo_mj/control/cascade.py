@@ -86,10 +86,12 @@ class CascadeController:
             force_loop, reference_filter, motion_loop,
         )
         self.state: CascadeState | None = None
+        self._saturated = False
         self._diag = nan_diagnostics(DIAGNOSTIC_NAMES)
 
     def reset(self, meas: Measurement) -> None:
         """x1 = 0, β̂ = β̂(0) (see ForceLoop), filter at rest at the measured q, θ̂e = 0."""
+        self._saturated = False
         self.state = CascadeState(
             self.force_loop.initial_state(meas.q_rad, meas.f_hm_nm),
             self.reference_filter.initial_state(meas.q_rad),
@@ -100,12 +102,16 @@ class CascadeController:
     def update(self, meas: Measurement) -> float:
         if self.state is None:
             raise RuntimeError("CascadeController.update called before reset")
-        force_state, force = self.force_loop.step(self.state.force, meas.t_s, meas.f_hm_nm)
+        # Anti-windup: hold β̂ while the previous command saturated.
+        force_state, force = self.force_loop.step(
+            self.state.force, meas.t_s, meas.f_hm_nm, adapt=not self._saturated
+        )
         ref = self.reference_filter.step(self.state.filter, force.alpha1_rad)
         motion_state, motion = self.motion_loop.step(
             self.state.motion, meas, ref.x2d_rad, ref.x2d_dot_rad_s
         )
         self.state = CascadeState(force_state, ref, motion_state)
+        self._saturated = motion.u != motion.u_raw
         self._diag = _diagnostics(force, ref.x2d_rad, ref.x2d_dot_rad_s, motion)
         return motion.u
 

@@ -80,7 +80,9 @@ class ForceLoop:
 
     Defaults: k1 = 20 1/s, ω1 = 1, g1 = 0, Γ1 = diag(0, 60) (paper, FARC). Bounds
     θ1 ∈ [35, 90] N·m/rad contain the plant's K = 40 and K̂ = 45 with margin for a stiffer cuff;
-    θ2 ∈ [−60, 60] N·m contains K·q_h for K = 40 and |q_h| < 1.5 rad.
+    θ2 ∈ [−100, 100] N·m: θ̂2 converges to θ̂1·q_h (θ̂1 = K̂ is not adapted), which over the
+    rig's range −0.6 … 1.5 rad stays within ±68 N·m for K̂ = 45 (±60 bounded it at q_h = 1.33).
+    Note that θ1min also sets FDRC's steady force on a ramp, F = θ1min·v/k1.
     """
 
     nominal: NominalModel  #: supplies θ̂1(0) = K̂ (and θ̂2(0) if not theta2_from_first_sample)
@@ -92,8 +94,10 @@ class ForceLoop:
     gamma_theta2_per_s2: float = 60.0  #: Γ1[1], adaptation rate of θ̂2 [1/s²]; FARC 60, FDRC 0
     theta1_min_nm_rad: float = 35.0  #: θ1min [N·m/rad]
     theta1_max_nm_rad: float = 90.0  #: θ1max [N·m/rad]
-    theta2_min_nm: float = -60.0  #: θ2min [N·m]
-    theta2_max_nm: float = 60.0  #: θ2max [N·m]
+    theta2_min_nm: float = -100.0  #: θ2min [N·m]; θ̂2 → θ̂1·q_h, up to 90·1.1 over the rig's range
+    theta2_max_nm: float = 100.0  #: θ2max [N·m]
+    alpha1_min_rad: float = -math.inf  #: lower clamp of α1 [rad]; the experiments pass the joint range
+    alpha1_max_rad: float = math.inf  #: upper clamp of α1 [rad]
     robust1: str = "linear"  #: α1s2 option, one of ROBUST_OPTIONS
     eps1_n2m2s: float | None = None  #: ε1 > 0 [N²·m²·s]; required by "smooth"
     delta1_nm: float | None = None  #: δ1 ≥ sup|Δ1| [N·m]; required by "smooth"
@@ -141,9 +145,14 @@ class ForceLoop:
         return ForceLoopState(0.0, (th1, th2))
 
     def step(
-        self, state: ForceLoopState, t_s: float, f_hm_nm: float
+        self, state: ForceLoopState, t_s: float, f_hm_nm: float, adapt: bool = True
     ) -> tuple[ForceLoopState, ForceLoopOutput]:
-        """One sample of Eqs. 8, 10 and 14 (class docstring)."""
+        """One sample of Eqs. 8, 10 and 14 (class docstring).
+
+        ``adapt=False`` holds β̂ (anti-windup: the cascade passes it while the valve
+        saturates, when z1 no longer measures the parameter error).  α1 is clamped to
+        [alpha1_min_rad, alpha1_max_rad]: a reference outside the joint range cannot be met.
+        """
         x1 = state.x1_nm_s + self.sample_time_s * f_hm_nm
         x1d, x1d_dot = self.x1d(t_s)
         z1 = x1 - x1d
@@ -157,11 +166,16 @@ class ForceLoop:
             h1 = math.hypot(*theta_m) * math.hypot(*phi1) + self.delta1_nm
             k1s += h1 * h1 / (4.0 * self.eps1_n2m2s)
         alpha1 = alpha1a + k1s * z1 / self.theta1_min_nm_rad
+        alpha1 = min(max(alpha1, self.alpha1_min_rad), self.alpha1_max_rad)
         tau1 = (self.omega1 * phi1[0] * z1, self.omega1 * z1)
         ts, lo, hi = self.sample_time_s, self._lo, self._hi
         theta_next = (
-            projected_update(th1, g_a * tau1[0], float(lo[0]), float(hi[0]), ts),
-            projected_update(th2, g_b * tau1[1], float(lo[1]), float(hi[1]), ts),
+            (
+                projected_update(th1, g_a * tau1[0], float(lo[0]), float(hi[0]), ts),
+                projected_update(th2, g_b * tau1[1], float(lo[1]), float(hi[1]), ts),
+            )
+            if adapt
+            else (th1, th2)
         )
         return (
             ForceLoopState(x1, theta_next),
