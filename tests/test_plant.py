@@ -11,7 +11,7 @@ from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
 from exo_mj.human import Hold, SumOfSines
-from exo_mj.hydraulics import eq1_rhs, null_pressures, orifice_root
+from exo_mj.hydraulics import eq1_rhs, null_pressures, orifice_root, pressure_rates
 from exo_mj.model import ModelError, load_model
 from exo_mj.params import SensorParams
 from exo_mj.sim import initial_state, simulate
@@ -113,6 +113,27 @@ def test_payload_gravity_torque_after_xml_edit(write_model):
         assert d.qfrc_bias[km.knee_dof] == pytest.approx(mgl * math.sin(q), rel=1e-9)
 
 
+def _paper_eq1(t, y, u, hp, inertia, gravity, damping):
+    """Eq. 1 of the paper written out here, independently of exo_mj.hydraulics (errata of
+    NOTES §1: V1 = Vh1 − A1·h·q, V2 = Vh2 + A2·h·q, signed orifice root), ideal valve,
+    no leakage, no laminar region, no human spring."""
+    q, qd, p1, p2 = y
+    ps, pr = hp.supply_pressure_pa, hp.return_pressure_pa
+    a1, a2, h, be = hp.area_1_m2, hp.area_2_m2, hp.moment_arm_m, hp.bulk_modulus_pa
+
+    def sroot(x):
+        return math.copysign(math.sqrt(abs(x)), x)
+
+    if u >= 0:
+        q1, q2 = hp.flow_gain_1 * u * sroot(ps - p1), hp.flow_gain_2 * u * sroot(p2 - pr)
+    else:
+        q1, q2 = hp.flow_gain_1 * u * sroot(p1 - pr), hp.flow_gain_2 * u * sroot(ps - p2)
+    v1, v2 = hp.volume_1_m3 - a1 * h * q, hp.volume_2_m3 + a2 * h * q
+    friction = hp.coulomb_nm * 2 / math.pi * math.atan(hp.coulomb_slope_s_rad * qd)
+    qdd = (-h * (p1 * a1 - p2 * a2) - gravity * math.sin(q) - damping * qd - friction) / inertia
+    return [qd, qdd, be / v1 * (a1 * h * qd + q1), be / v2 * (-a2 * h * qd - q2)]
+
+
 def _radau_error(dt_s: float) -> tuple[float, float]:
     """Max |Δq| [rad] and max |ΔP|/Ps of the MuJoCo plant against Radau on Eq. 1."""
     overrides = {"hyd_leakage_m3_s_pa": 0.0, "hyd_null_leakage_m3_s_pa": 0.0, "hyd_laminar_dp_pa": 0.0,
@@ -131,8 +152,8 @@ def _radau_error(dt_s: float) -> tuple[float, float]:
     for i, (t0, t1) in enumerate(zip(breaks[:-1], breaks[1:])):
         u = steps[i][1]
         sol = solve_ivp(
-            eq1_rhs, (t0, t1), y, method="Radau", rtol=1e-9, atol=[1e-10, 1e-9, 1e-2, 1e-2],
-            dense_output=True, args=(lambda _t, u=u: u, hp, mech.J_kgm2, mech.gravity_nm, mech.damping_nms),
+            _paper_eq1, (t0, t1), y, method="Radau", rtol=1e-9, atol=[1e-10, 1e-9, 1e-2, 1e-2],
+            dense_output=True, args=(u, hp, mech.J_kgm2, mech.gravity_nm, mech.damping_nms),
         )  # fmt: skip
         sel = (t >= t0 - 1e-12) & (t < t1 - 1e-12)
         ys.append(sol.sol(t[sel]))
@@ -159,6 +180,35 @@ def test_halving_dt_does_not_increase_error():
     e2 = _radau_error(2.5e-4)
     assert e2[0] <= 0.75 * e1[0]
     assert e2[1] <= 0.75 * e1[1]
+
+
+def test_library_rhs_equals_the_papers_equation():
+    """exo_mj.hydraulics.eq1_rhs (and so the plant's kernels) equals the independent Eq. 1
+    above at random states and openings, including a non-ideal default spool (eq1_rhs treats
+    the valve as ideal): 1e-12 relative."""
+    overrides = {"hyd_leakage_m3_s_pa": 0.0, "hyd_null_leakage_m3_s_pa": 0.0, "hyd_laminar_dp_pa": 0.0}
+    km = load_model(interface_stiffness_nm_rad=0.0, hyd_overrides=overrides)
+    hp, mech = km.hyd, km.mech
+    assert hp.spool_bandwidth_rad_s > 0
+    rng = np.random.default_rng(5)
+    for _ in range(200):
+        y = [rng.uniform(-0.5, 1.4), rng.uniform(-1, 1), rng.uniform(1e4, 6e6), rng.uniform(1e4, 6e6)]
+        u = rng.uniform(-1, 1)
+        ref = _paper_eq1(0.0, y, u, hp, mech.J_kgm2, mech.gravity_nm, mech.damping_nms)
+        got = eq1_rhs(0.0, np.array(y), lambda _t: u, hp, mech.J_kgm2, mech.gravity_nm, mech.damping_nms)
+        np.testing.assert_allclose(got, ref, rtol=1e-12, atol=1e-9)
+    # and the pressure rates with leakage switched on add exactly the two leakage flows
+    km2 = load_model()
+    p1, p2, q, qd, u = 1.5e6, 3.0e6, 0.3, 0.1, 0.2
+    r = pressure_rates(q, qd, u, p1, p2, km2.hyd)
+    r0 = pressure_rates(q, qd, u, p1, p2, km.hyd.__class__(**{**km2.hyd.__dict__, "leakage_m3_s_pa": 0.0,
+                                                              "null_leakage_m3_s_pa": 0.0}))  # fmt: skip
+    h = km2.hyd
+    v1, v2 = h.chamber_volumes_m3(q)
+    s = h.supply_pressure_pa + h.return_pressure_pa
+    ql, cn = h.leakage_m3_s_pa * (p1 - p2), h.null_leakage_m3_s_pa
+    assert r[0] - r0[0] == pytest.approx(h.bulk_modulus_pa / v1 * (-ql + cn * (s - 2 * p1)), rel=1e-9)
+    assert r[1] - r0[1] == pytest.approx(h.bulk_modulus_pa / v2 * (ql + cn * (s - 2 * p2)), rel=1e-9)
 
 
 def test_oil_column_natural_frequency():
