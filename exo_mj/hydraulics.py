@@ -20,11 +20,12 @@ which is C∞, equals Δp/√Δp_lam near 0 (laminar, finite dQ/dP) and → sign
 |Δp| ≫ Δp_lam (turbulent).
 
 Null leakage.  A real servo valve leaks across its metering lands (radial clearance, lap);
-modelled as a constant laminar conductance Cn on each of the four edges, it holds both
-chambers near (Ps + Pr)/2 when the spool is centred, and its flow-pressure coefficient 2·Cn
-damps the oil-column mode, which a zero-lap valve with no leakage leaves almost undamped
-(NOTES §2).  Unlike cross-piston leakage it does not let a held load sink, and it keeps the
-meter-in chamber pressurised when the load overruns (no cavitation in fast flexion).
+modelled as a constant laminar conductance Cn on each of the four edges, it drives both
+chambers towards (Ps + Pr)/2 when the spool is centred (so a single-rod cylinder pushes with
+−h·(A1 − A2)·(Ps + Pr)/2 and holding still needs a valve bias), and its flow-pressure
+coefficient 2·Cn damps the oil-column mode, which a zero-lap valve with no leakage leaves
+almost undamped (NOTES §2).  Unlike cross-piston leakage it keeps the meter-in chamber
+pressurised when the load overruns (no cavitation in fast flexion).
 
 Time stepping (one physics step of length dt, MuJoCo Euler):
   1. spool: backward Euler, x_v⁺ = (x_v + dt·ω_v·sat(u)) / (1 + dt·ω_v);

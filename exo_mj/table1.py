@@ -29,6 +29,8 @@ def _run_row(row: Table1Row, out_dir: str, model_path: str | None, duration_s: f
         "key": row.key,
         "sim_nrms": res["metrics"]["f_hm_nrms"],
         "paper_nrms": row.paper_nrms,
+        "sim_nrms_human": res["metrics"]["f_hm_nrms_human"],
+        "qdot_err_rms": res["metrics"]["qdot_err_rms"],
         "f_hm_rms": res["metrics"]["f_hm_rms"],
         "qdot_rms": res["metrics"]["qdot_rms"],
         "track_err_rms_rad": res["metrics"]["track_err_rms_rad"],
@@ -45,15 +47,16 @@ def render_markdown(rows: list[dict[str, Any]]) -> str:
     base_pap = TABLE1[0].paper_nrms
     lines = [
         "| row | paper ‖F_hm‖_nrms | sim ‖F_hm‖_nrms [N·m·s/rad] | paper / FDRC+C1 | sim / FDRC+C1 "
-        "| sim rms F_hm [N·m] | sim rms q̇ [rad/s] | sim rms z2 [rad] | status |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---|",
+        "| sim rms F_hm / rms q̇_h | sim rms F_hm [N·m] | sim rms q̇ [rad/s] | sim rms (q̇ − q̇_h) [rad/s] "
+        "| sim rms z2 [rad] | status |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
     for r in rows:
         name = f"{r['high'].upper()}+{r['low'].upper()} ({r['set'].capitalize()})"
         lines.append(
             f"| {name} | {r['paper_nrms']:.4f} | {r['sim_nrms']:.4f} | {r['paper_nrms'] / base_pap:.3f} "
-            f"| {r['sim_nrms'] / base_sim:.3f} | {r['f_hm_rms']:.4f} | {r['qdot_rms']:.4f} "
-            f"| {r['track_err_rms_rad']:.2e} | {r['status']} |"
+            f"| {r['sim_nrms'] / base_sim:.3f} | {r['sim_nrms_human']:.4f} | {r['f_hm_rms']:.4f} "
+            f"| {r['qdot_rms']:.4f} | {r['qdot_err_rms']:.4f} | {r['track_err_rms_rad']:.2e} | {r['status']} |"
         )
     return "\n".join(lines) + "\n"
 
