@@ -26,7 +26,6 @@ import pytest
 from exo_mj import hydraulics as hy
 from exo_mj.control import make_controller
 from exo_mj.experiments import human_motion
-from exo_mj.human import Hold
 from exo_mj.model import KneeExoModel, load_model
 from exo_mj.params import SensorParams
 from exo_mj.sim import initial_state, simulate
