@@ -23,6 +23,15 @@ def rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(x * x))) if x.size else math.nan
 
 
+def _nrms_after(traj: Trajectory, t0_s: float) -> float:
+    """The paper's index over t ≥ t0_s: without the start transient (the run starts from the
+    turbulent-null pressures, not from the leaky valve's equilibrium, and the controllers
+    start from rest)."""
+    sel = traj["t_s"] >= t0_s
+    v = rms(traj["qdot_rad_s"][sel])
+    return rms(traj["f_hm"][sel]) / v if sel.any() and v > 0 else math.nan
+
+
 def run_metrics(
     traj: Trajectory,
     valve_limit: float,
@@ -48,6 +57,7 @@ def run_metrics(
         "qdot_rms": v_rms,
         "f_hm_nrms": f_rms / v_rms if v_rms > 0 else math.nan,
         "f_hm_nrms_human": f_rms / vh_rms if vh_rms > 0 else math.nan,
+        "f_hm_nrms_from_1s": _nrms_after(traj, 1.0),
         "qdot_err_rms": rms(traj["qdot_rad_s"] - qh_dot),
         "f_hm_max_abs": float(np.max(np.abs(traj["f_hm"]))) if traj.n else math.nan,
         "track_err_rms_rad": rms(err),

@@ -57,6 +57,7 @@ PLANT_PARAMS: tuple[str, ...] = ("payload_kg", "interface_stiffness_nm_rad", "va
 METRIC_COLUMNS: dict[str, str] = {
     "f_hm_nrms": "f_hm_nrms",
     "f_hm_nrms_human": "f_hm_nrms_human",
+    "f_hm_nrms_from_1s": "f_hm_nrms_from_1s",
     "qdot_err_rms": "qdot_err_rms",
     "f_hm_rms": "f_hm_rms",
     "qdot_rms": "qdot_rms",

@@ -365,3 +365,28 @@ def test_null_leakage_damping_matches_linearisation(write_model):
     q_lin = np.array([(expm(jac * ti) @ x0)[0] for ti in t[::10]])
     err = np.max(np.abs(qs[::10] - q_lin)) / np.max(np.abs(q_lin))
     assert err < 0.05
+
+
+def test_mjcf_sensors_agree_with_the_plugin():
+    """The cylinder torque reaches MuJoCo as *actuator* force: the MJCF's actuatorfrc sensor
+    reads −h(A1·P1⁺ − A2·P2⁺) of the plugin's updated pressures, and the joint/tendon sensors
+    read the state (exact to 1e-9 relative: same numbers through MuJoCo's sensor pipeline)."""
+    from exo_mj.hydraulics import cylinder_torque_nm, pressure_step, spool_step
+
+    km = load_model()
+    m = km.model
+    d = mujoco.MjData(m)
+    initial_state(km, d, 0.3, 0.35)
+    d.ctrl[km.plugin_ids.cylinder] = 0.2
+    d.qvel[km.knee_dof] = 0.05
+    with km.plugin(d):
+        mujoco.mj_forward(m, d)
+    a = km.plugin_ids.act_adr
+    xv = spool_step(d.act[a + 2], 0.2, m.opt.timestep, km.hyd)
+    p1, p2 = pressure_step(0.3, 0.05, xv, d.act[a], d.act[a + 1], m.opt.timestep, km.hyd)
+    sd, adr = d.sensordata, km.sensor_adr
+    assert sd[adr["cylinder_torque"]] == pytest.approx(cylinder_torque_nm(p1, p2, km.hyd), rel=1e-9)
+    assert sd[adr["knee_q"]] == pytest.approx(0.3, rel=1e-12)
+    assert sd[adr["knee_qdot"]] == pytest.approx(0.05, rel=1e-12)
+    assert sd[adr["human_q"]] == pytest.approx(0.35, rel=1e-12)
+    assert sd[adr["hmi_deflection"]] == pytest.approx(0.05, rel=1e-9)
