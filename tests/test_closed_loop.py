@@ -45,7 +45,7 @@ def test_set1_tracking_is_bounded_and_small(set1_runs, low):
 
 def test_set1_adaptation_beats_deterministic_robust(set1_runs):
     """C3 removes the constant part of the lumped disturbance that C2 leaves: its rms error
-    must be at least 3× smaller (measured ≈ 12× over one 12.7 s cycle)."""
+    must be at least 3× smaller (measured ≈ 11× over one 12.7 s cycle)."""
     assert set1_runs["c3"]["track_err_rms_rad"] * 3 < set1_runs["c2"]["track_err_rms_rad"]
 
 

@@ -321,7 +321,7 @@ def test_null_leakage_damping_matches_linearisation(write_model):
     """Centred valve, no gravity, no friction: the valve's null leakage holds both chambers at
     (Ps + Pr)/2 and the human spring balances the resulting −h(A1 − A2)(Ps + Pr)/2.  A small
     velocity kick about that equilibrium rings at the frequency and damping ratio of the
-    linearised (q, q̇, P1, P2) model: the responses agree to 5 % of the peak (measured 2.8 %,
+    linearised (q, q̇, P1, P2) model: the responses agree to 5 % of the peak (measured 2.9 %,
     the phase error of first-order time stepping at dt·ω ≈ 0.02; without the null leakage
     the mode would ring at ζ ≈ 0.01 and miss by ~100 %)."""
     xml = default_xml().replace('gravity="0 0 -9.81"', 'gravity="0 0 0"')
