@@ -144,8 +144,8 @@ class ARCMotionLoop:
     θe_max = 0.6 rad/s / φ̂2(0): 0.6 rad/s is the velocity that a total leakage conductance of
     2e-12 m³/(s·Pa) (the plant's cross-piston plus null leakage; NOTES §2) spills across the
     full Ps − Pr (2e-12·4.55e6/(A1·h) = 0.58 rad/s), the largest slowly varying flow error we
-    expect. On the full plant (Set3/Set4 FARC+C3) φ̂2·θ̂e spans 0 … −0.52 rad/s (θ̂e down to
-    −636 of ±731 rad/s³), inside the bound; a 0.3 rad/s bound would hold it on the bound;
+    expect. On the full plant (Set3/Set4 FARC+C3) φ̂2·θ̂e spans 0 … −0.48 rad/s (θ̂e down to
+    −586 of ±731 rad/s³), inside the bound; a 0.3 rad/s bound would hold it on the bound;
     min_dp_fraction = 0.02 keeps ΔP ≥ 92 kPa, so the
     valve gain cannot be taken as less than 1/5 of its mid-pressure value (√(2.28/0.092)).
     """
