@@ -95,7 +95,12 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--human", choices=HUMAN_MOTIONS, default="smooth_random",
                      help="human intent of Set2-4 (default smooth_random)")  # fmt: skip
     run.add_argument("--gain", type=_gain, action="append", default=[], metavar="NAME=VALUE",
-                     help="controller override by field name, e.g. k1_per_s=15 or omega_f_rad_s=30 (repeatable)")  # fmt: skip
+                     help="controller override by field name, e.g. k1_per_s=15 or omega_f_rad_s=30 (repeatable)")
+    run.add_argument("--sensor", type=_gain, action="append", default=[], metavar="NAME=VALUE",
+                     help="sensor setting of exo_mj.params.SensorParams, e.g. encoder_counts_per_rev=1024, "
+                          "force_noise_nm=0.1, sample_time_s=0.005 (repeatable)")
+    run.add_argument("--delay-samples", type=_nonneg_int, default=0,
+                     help="valve-command delay in samples (default 0, as the paper's design)")  # fmt: skip
     run.add_argument("--out", type=Path, required=True, help="output directory")
     _add_rerun(run)
 
@@ -135,6 +140,19 @@ def _sink(args):
     return RerunSink(rrd_path=args.rrd, spawn=args.spawn, connect_url=args.connect, enabled=not args.no_rrd)
 
 
+def _sensors(pairs: list[tuple[str, float]]):
+    from dataclasses import fields
+
+    from .params import ParameterError, SensorParams
+
+    valid = {f.name for f in fields(SensorParams)}
+    unknown = sorted({k for k, _ in pairs} - valid)
+    if unknown:
+        raise ParameterError(f"unknown sensor setting(s) {unknown}; valid: {sorted(valid)}")
+    values = {k: (int(v) if k == "encoder_counts_per_rev" and v == int(v) else v) for k, v in pairs}
+    return SensorParams(**values)
+
+
 def _report(result: dict) -> int:
     m = result["metrics"]
     print(
@@ -165,6 +183,7 @@ def main(argv: list[str] | None = None) -> int:
             )  # fmt: skip
             res = run_experiment(
                 cfg, out_dir=args.out, model_path=args.model, sink=_sink(args), gains=dict(args.gain),
+                sensors=_sensors(args.sensor), delay_samples=args.delay_samples,
                 progress=stderr_progress(f"{cfg.experiment}"),
             )  # fmt: skip
             return _report(res)

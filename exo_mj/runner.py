@@ -198,19 +198,23 @@ def run_experiment(
     command: str = "run",
     progress: Callable[[float], None] | None = None,
     gains: dict[str, float] | None = None,
+    delay_samples: int = 0,
 ) -> dict[str, Any]:
     """Simulate one experiment configuration and write its outputs to ``out_dir``.
 
-    ``gains``: controller overrides by field name (exo_mj.control.make_controller).
+    ``gains``: controller overrides by field name (exo_mj.control.make_controller);
+    ``delay_samples``: valve-command delay in samples (exo_mj.sim.simulate).
     """
     out = prepare_out_dir(out_dir)
     sink.check(out)
     km, controller, human = build_experiment(cfg, model_path=model_path, sensors=sensors, gains=gains)
-    res = simulate(km, controller, human, duration_s=cfg.duration_s, sensors=sensors, seed=cfg.seed, progress=progress)
+    res = simulate(km, controller, human, duration_s=cfg.duration_s, sensors=sensors, seed=cfg.seed,
+                   progress=progress, delay_samples=delay_samples)  # fmt: skip
     name = f"{cfg.experiment} {(cfg.high + '+') if cfg.high else ''}{cfg.low}"
     return write_outputs(
         command=command,
-        config={**cfg.to_dict(), "sensors": sensors.__dict__.copy()},
+        config={**cfg.to_dict(), "sensors": sensors.__dict__.copy(), "delay_samples": delay_samples,
+                "gains": dict(gains or {})},  # fmt: skip
         km=km,
         controller_config=controller.config_dict(),
         res=res,

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Callable, Protocol
 
@@ -106,6 +107,7 @@ def simulate(
     q0_rad: float | None = None,
     record_poses: bool = True,
     progress: Callable[[float], None] | None = None,
+    delay_samples: int = 0,
 ) -> SimResult:
     """Run one closed-loop simulation.
 
@@ -120,7 +122,12 @@ def simulate(
         q0_rad: initial knee angle; default q_h(0).
         record_poses: also record body/site poses for the 3D view.
         progress: called with the fraction done, about 100 times per run.
+        delay_samples: computation/transport delay of the valve command in whole samples; the
+            command computed at t_k acts from t_(k+delay) (0: at once, as in the paper's
+            design; real 100 Hz rigs have up to one sample).  Column ``u`` is what acts.
     """
+    if not (isinstance(delay_samples, int) and 0 <= delay_samples <= 100):
+        raise ParameterError(f"delay_samples = {delay_samples!r} must be a whole number in [0, 100]")
     if not (isinstance(duration_s, (int, float)) and math.isfinite(duration_s) and 0 < duration_s <= 3600.0):
         raise ParameterError(f"duration_s = {duration_s!r} must be a number in (0, 3600] s")
     ts = sensors.sample_time_s
@@ -173,6 +180,7 @@ def simulate(
     xpos, xquat, site_xpos = d.xpos, d.xquat, d.site_xpos
     qh_list, qh_vel_list = qh.tolist(), qh_vel.tolist()
     vlim = hp.valve_limit
+    pending = deque([0.0] * delay_samples)  # commands computed but not yet acting
     with km.plugin(d):
         try:
             for k in range(n_ticks):
@@ -190,6 +198,9 @@ def simulate(
                 if not math.isfinite(u):
                     raise SimulationDiverged(f"controller returned u = {u} at t = {t:.4f} s")
                 u_sat = vlim if u > vlim else (-vlim if u < -vlim else u)
+                if delay_samples:
+                    pending.append(u_sat)
+                    u_sat = pending.popleft()
                 ctrl[cyl] = u_sat
 
                 row = buf.row()

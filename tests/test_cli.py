@@ -209,3 +209,20 @@ def test_human_motion_is_selectable(tmp_path, capsys):
     assert qh[1] - qh[0] == pytest.approx(dq, rel=1e-9)
     code, _, err = _run(["run", "--experiment", "set2", "--human", "dance", "--out", str(out)], capsys)
     assert code == 2 and "invalid choice: 'dance'" in err
+
+
+def test_delay_and_sensor_options(tmp_path, capsys):
+    """--delay-samples 2: the acting command u is the controller's command of two samples
+    earlier (exactly; 0 before); --sensor changes the encoder, visible as its quantum."""
+    out = tmp_path / "d"
+    argv = ["run", "--experiment", "set3", "--duration", "1", "--no-rrd", "--delay-samples", "2",
+            "--sensor", "encoder_counts_per_rev=512", "--out", str(out)]  # fmt: skip
+    code, _, _ = _run(argv, capsys)
+    assert code == 0
+    csv = read_timeseries_csv(out / "timeseries.csv")
+    np.testing.assert_array_equal(csv["u"][2:], csv["ctrl_u"][:-2])
+    assert csv["u"][0] == 0.0 and csv["u"][1] == 0.0
+    quantum = 2 * np.pi / 512
+    np.testing.assert_allclose(csv["meas_q_rad"] / quantum, np.round(csv["meas_q_rad"] / quantum), atol=1e-9)
+    res = json.loads((out / "result.json").read_text())
+    assert res["config"]["delay_samples"] == 2 and res["config"]["sensors"]["encoder_counts_per_rev"] == 512

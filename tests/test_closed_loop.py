@@ -29,17 +29,18 @@ def set1_runs():
     return out
 
 
-@pytest.mark.parametrize("low", ["c1", "c2", "c3"])
-def test_set1_tracking_is_bounded_and_small(set1_runs, low):
-    """Set1 (v_max 0.1 rad/s, a_max 0.3 rad/s²): every loop tracks the 0.5 rad stroke with rms
-    error < 2e-2 rad (4 % of the stroke, 13 encoder counts) and max error < 5e-2 rad, without
-    saturating.  Bounded-and-small is what Theorem A promises for each loop; the size is set by
-    the lumped disturbance that C1/C2 cannot remove (the valve's load- and pressure-dependent
-    null flow), a velocity error d gives C1 a steady z2 ≈ d·VF/kp (measured ≈ 1.1e-2 rad rms).
+@pytest.mark.parametrize("low, rms_bound, max_bound", [("c1", 2e-2, 4e-2), ("c2", 2.5e-2, 5e-2), ("c3", 2.5e-3, 2e-2)])
+def test_set1_tracking_is_bounded_and_small(set1_runs, low, rms_bound, max_bound):
+    """Set1 (v_max 0.1 rad/s, a_max 0.3 rad/s²): each loop tracks the 0.5 rad stroke without
+    saturating, with an rms error ≈ 2× below what it measures on this plant (C1 1.0e-2, C2
+    1.2e-2, C3 1.0e-3 rad) so a regression of either loop is caught.  Bounded-and-small is what
+    Theorem A promises; the size is set by the lumped disturbance C1/C2 cannot remove (the
+    valve bias against leakage and gravity): a velocity error d gives C1 a steady z2 ≈ d·VF/kp.
+    The max bound of C3 covers its start transient, before θ̂e has adapted.
     """
     m = set1_runs[low]
-    assert m["track_err_rms_rad"] < 2e-2
-    assert m["track_err_max_rad"] < 5e-2
+    assert m["track_err_rms_rad"] < rms_bound
+    assert m["track_err_max_rad"] < max_bound
     assert m["valve_saturated_fraction"] == 0.0
 
 
@@ -74,11 +75,12 @@ def set2_runs():
 @pytest.mark.parametrize("high", ["fdrc", "farc"])
 def test_force_loops_follow_the_human(set2_runs, high):
     """The exoskeleton follows the moving human (q_h spans ≈ 0.6 rad): |q − q_h| stays below
-    0.05 rad, i.e. the interaction torque below K·0.05 = 2 N·m, and the valve never saturates."""
+    0.04 rad and the interaction torque below 1.5 N·m (≈ 2× the measured 0.018 rad / 0.73 N·m
+    of FDRC), and the valve never saturates."""
     traj, m = set2_runs[high]
     assert np.ptp(traj["qh_rad"]) > 0.3
-    assert np.max(np.abs(traj["q_rad"] - traj["qh_rad"])) < 0.05
-    assert m["f_hm_max_abs"] < 2.0
+    assert np.max(np.abs(traj["q_rad"] - traj["qh_rad"])) < 0.04
+    assert m["f_hm_max_abs"] < 1.5
     assert m["valve_saturated_fraction"] == 0.0
 
 
