@@ -8,7 +8,7 @@ Scaling note (low level). The paper's Γ2 = 2e3 is in units that cannot be recov
 linearised adaptation dynamics instead. With θ̃e = θ̂e − θe and the control law of Eq. 18,
 ż2 = −k2·z2 − φ2·θ̃e and θ̃e' = Γ2·φ2·z2, i.e. s² + k2·s + Γ2·φ2² = 0. Choosing
 Γ2 = γ2/φ̂2(0)² with γ2 = 200 1/s² and k2 = 30 1/s puts the poles at −10 and −20 1/s, so the
-estimate settles in ≈ 0.5 s, as in the paper's Fig. 4. Γ2 is then in 1/s⁶.
+estimate settles in ≈ 0.5 s (within seconds, like the estimates the paper plots). Γ2 is in 1/s⁶.
 """
 
 from __future__ import annotations
