@@ -171,7 +171,7 @@ def test_ctrl_c_flushes_partial_outputs(tmp_path):
     deadline = time.time() + 60
     while not out.exists() and time.time() < deadline:
         time.sleep(0.05)
-    time.sleep(1.5)  # the loop is running by now (model load + import take < 1 s after mkdir)
+    time.sleep(3.0)  # the loop is running by now (model load and plugin set-up take ≈ 1 s after mkdir)
     proc.send_signal(signal.SIGINT)
     stdout, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 130, stderr
