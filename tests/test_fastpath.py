@@ -153,26 +153,6 @@ def test_friction_only_matches(fp):
     np.testing.assert_allclose(out[True], out[False], rtol=TRAJECTORY_RTOL, atol=0.0)
 
 
-@needs_numba
-def test_pressures_are_mujoco_state_with_fast_plugin(fp, km):
-    """mj_getState/mj_setState replays a run of the native plugin bit for bit."""
-    m = km.model
-    d = mujoco.MjData(m)
-    initial_state(km, d, 0.3, 0.35)
-    d.ctrl[km.plugin_ids.cylinder] = 0.2
-    spec = mujoco.mjtState.mjSTATE_INTEGRATION
-    state = np.empty(mujoco.mj_stateSize(m, spec))
-    with hy.make_plugin(m, d, km.hyd, km.plugin_ids, fast=True):
-        mujoco.mj_step(m, d, nstep=100)
-        mujoco.mj_getState(m, d, state, spec)
-        mujoco.mj_step(m, d, nstep=200)
-        first = np.concatenate([d.qpos, d.act])
-        mujoco.mj_setState(m, d, state, spec)
-        mujoco.mj_step(m, d, nstep=200)
-        second = np.concatenate([d.qpos, d.act])
-    assert np.array_equal(first, second)
-
-
 # -- installation semantics -------------------------------------------------------------------
 @needs_numba
 def test_native_callbacks_are_installed_without_trampoline(fp, km):

@@ -11,7 +11,7 @@ from scipy.integrate import solve_ivp
 from scipy.optimize import brentq
 
 from exo_mj.human import Hold, SumOfSines
-from exo_mj.hydraulics import eq1_rhs, null_pressures, orifice_root, pressure_rates
+from exo_mj.hydraulics import eq1_rhs, null_pressures, numba_available, orifice_root, pressure_rates
 from exo_mj.model import ModelError, load_model
 from exo_mj.params import SensorParams
 from exo_mj.sim import initial_state, simulate
@@ -249,8 +249,13 @@ def test_orifice_root_limits():
         assert orifice_root(dp, lam)[1] == pytest.approx(num, rel=1e-6)
 
 
-def test_pressures_are_mujoco_state():
-    """[P1, P2, x_v] live in d.act: mj_getState/mj_setState replays the run bit for bit."""
+@pytest.mark.parametrize("fast", [
+    False,
+    pytest.param(True, marks=pytest.mark.skipif(not numba_available(), reason="numba is not installed")),
+])  # fmt: skip
+def test_pressures_are_mujoco_state(fast):
+    """[P1, P2, x_v] live in d.act: mj_getState/mj_setState replays the run bit for bit, with
+    the Python and with the native plugin."""
     km = load_model()
     m = km.model
     d = mujoco.MjData(m)
@@ -258,7 +263,7 @@ def test_pressures_are_mujoco_state():
     d.ctrl[km.plugin_ids.cylinder] = 0.2
     spec = mujoco.mjtState.mjSTATE_INTEGRATION
     state = np.empty(mujoco.mj_stateSize(m, spec))
-    with km.plugin(d):
+    with km.plugin(d, fast=fast):
         mujoco.mj_step(m, d, nstep=100)
         mujoco.mj_getState(m, d, state, spec)
         mujoco.mj_step(m, d, nstep=200)
