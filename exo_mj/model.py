@@ -54,8 +54,6 @@ class KneeExoModel:
     plugin_ids: PluginIds
     path: Path
     sha256: str
-    knee_qpos: int
-    knee_dof: int
     human_qpos: int
     human_dof: int
     hmi_tendon: int
@@ -64,6 +62,16 @@ class KneeExoModel:
     site_ids: tuple[int, ...]
     sensor_adr: dict[str, int]
     edits: dict[str, Any]
+
+    @property
+    def knee_qpos(self) -> int:
+        """qpos index of the knee (the plugin's, looked up once)."""
+        return self.plugin_ids.qpos_adr
+
+    @property
+    def knee_dof(self) -> int:
+        """dof index of the knee."""
+        return self.plugin_ids.dof_adr
 
     @property
     def q_range_rad(self) -> tuple[float, float]:
@@ -277,8 +285,6 @@ def validate(model: mujoco.MjModel, path: Path, sha: str, edits: dict[str, Any])
         plugin_ids=plugin_ids,
         path=path,
         sha256=sha,
-        knee_qpos=int(model.jnt_qposadr[knee]),
-        knee_dof=int(model.jnt_dofadr[knee]),
         human_qpos=int(model.jnt_qposadr[human]),
         human_dof=int(model.jnt_dofadr[human]),
         hmi_tendon=hmi,
