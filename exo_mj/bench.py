@@ -14,8 +14,13 @@
 * sweep throughput: ``exo_mj.sweep.sweep_throughput`` with 1 and 2 worker processes, if
   that function exists.
 
-The machines are shared, so every variant runs once per repeat, interleaved, and each number
-is the median over ``repeats`` runs of ``seconds`` of simulated time.
+The machines are shared and their speed drifts by tens of per cent over seconds, so a ratio
+of two numbers measured seconds apart is mostly noise.  Every repeat therefore runs each
+variant once, in turn, on ``seconds`` of simulated time (a fraction of a second of wall time
+for the native variants, which run back to back); each ratio is computed *within* a repeat,
+from runs a few tens of milliseconds apart, and the reported ratio is the median over the
+``repeats`` repeats.  The µs/step figures are medians too; the spread of the closed-loop ratio
+over the repeats is reported as its quartiles (``closed_loop_vs_raw_q1``/``_q3``).
 """
 
 from __future__ import annotations
@@ -41,15 +46,15 @@ _STARTUP_PYTHON = "import exo_mj.sim, exo_mj.control"
 _STARTUP_FAST = _STARTUP_PYTHON + "; import exo_mj.fastpath as f; f.warm_up()"
 
 
-def _interleaved_medians(variants: dict[str, Callable[[], None]], repeats: int) -> dict[str, float]:
-    """Median wall time [s] of each variant; each repeat runs every variant once, in turn."""
+def _interleaved_times(variants: dict[str, Callable[[], None]], repeats: int) -> dict[str, list[float]]:
+    """Wall times [s] of each variant; each repeat runs every variant once, in turn."""
     times: dict[str, list[float]] = {k: [] for k in variants}
     for _ in range(repeats):
         for name, fn in variants.items():
             t0 = time.perf_counter()
             fn()
             times[name].append(time.perf_counter() - t0)
-    return {k: statistics.median(v) for k, v in times.items()}
+    return times
 
 
 @contextlib.contextmanager
@@ -83,31 +88,43 @@ def cold_startup_seconds() -> float:
         return startup_seconds(_STARTUP_FAST, 1, env={**os.environ, "NUMBA_CACHE_DIR": cache})
 
 
-def _sweep(n_runs: int, duration_s: float) -> tuple[float, float, float, str]:
-    """Steady-state sweep throughput [runs/s] with 1 and 2 workers and the 2-worker pool
-    start-up [s], or NaN and the reason."""
+def _sweep(n_runs: int, duration_s: float, repeats: int) -> dict[str, float | int | str]:
+    """Steady-state sweep throughput [runs/s] with 1 and 2 workers (medians over ``repeats``
+    alternating sweeps), the speed-up (median of the per-repeat ratios) and the 2-worker
+    pool's start-up and shutdown [s] (see :func:`exo_mj.sweep.sweep_throughput`)."""
     try:
         from .sweep import sweep_throughput
     except (ImportError, AttributeError) as exc:
-        return math.nan, math.nan, math.nan, f"exo_mj.sweep.sweep_throughput unavailable ({exc})"
-    one, _ = sweep_throughput(n_runs, duration_s, 1)
-    two, startup = sweep_throughput(n_runs, duration_s, 2)
-    return one, two, startup, "ok"
+        return {"sweep_note": f"exo_mj.sweep.sweep_throughput unavailable ({exc})"}
+    res = sweep_throughput(n_runs, duration_s, (1, 2), repeats)
+    one, two = res[1].runs_per_s, res[2].runs_per_s
+    return {
+        "sweep_runs": n_runs,
+        "sweep_run_duration_s": duration_s,
+        "sweep_repeats": repeats,
+        "sweep_runs_per_s_1_worker": statistics.median(one),
+        "sweep_runs_per_s_2_workers": statistics.median(two),
+        "sweep_pool_startup_s": res[2].startup_s,
+        "sweep_pool_shutdown_s": res[2].shutdown_s,
+        "sweep_speedup_2_workers": statistics.median(b / a for a, b in zip(one, two)),
+        "sweep_note": "ok",
+    }
 
 
 def run_bench(
     model_path=None,
-    seconds: float = 5.0,
-    repeats: int = 3,
+    seconds: float = 2.0,
+    repeats: int = 15,
     *,
     startup: bool = True,
-    sweep_runs: int = 8,
-    sweep_duration_s: float | None = None,
+    sweep_runs: int = 12,
+    sweep_duration_s: float = 5.0,
+    sweep_repeats: int = 3,
 ) -> dict[str, float | int | str]:
     """Measure the plant and the loop (see the module docstring).
 
     ``startup=False`` skips the fresh-interpreter start-up timing, ``sweep_runs=0`` the sweep;
-    each sweep run simulates ``sweep_duration_s`` (default ``seconds``).
+    each sweep run simulates ``sweep_duration_s`` (Set3 FARC+C3, a different human seed each).
     """
     from .control import make_controller
 
@@ -141,18 +158,28 @@ def run_bench(
 
         return run
 
-    variants = {"raw": raw, "plant": plant(False), "closed_python": closed(False, True)}
+    # The variants compared with raw run right after it (the slow Python ones last).
+    variants: dict[str, Callable[[], None]] = {"raw": raw}
     if fast:
         variants |= {"fast_plant": plant(True), "closed": closed(True, True), "closed_nopose": closed(True, False)}
+        variants |= {"plant": plant(False), "closed_python": closed(False, True)}
     else:
-        variants |= {"closed": variants["closed_python"], "closed_nopose": closed(False, False)}
+        variants |= {"closed": closed(False, True), "closed_nopose": closed(False, False), "plant": plant(False)}
+        variants["closed_python"] = variants["closed"]
     # One untimed pass: compile or load the native callbacks, warm caches.
     for fn in variants.values():
         fn()
-    us = {k: v / steps * 1e6 for k, v in _interleaved_medians(variants, repeats).items()}
+    times = _interleaved_times(variants, repeats)
+    us = {k: statistics.median(v) / steps * 1e6 for k, v in times.items()}
+
+    def ratio(num: str, den: str) -> float:
+        """Median over repeats of the within-repeat ratio num/den."""
+        return statistics.median(a / b for a, b in zip(times[num], times[den]))
+
     raw_us, plant_us, closed_us = us["raw"], us["plant"], us["closed"]
     fast_us = us.get("fast_plant", math.nan)
-    recording = closed_us / us["closed_nopose"] - 1.0
+    loop_ratios = sorted(a / b for a, b in zip(times["closed"], times["raw"]))
+    q1, _, q3 = statistics.quantiles(loop_ratios, n=4) if repeats >= 2 else (math.nan,) * 3
 
     out: dict[str, float | int | str] = {
         "physics_steps_per_run": steps,
@@ -163,24 +190,22 @@ def run_bench(
         "fast_plant_us_per_step": fast_us,
         "closed_loop_us_per_step": closed_us,
         "closed_loop_py_us_per_step": us["closed_python"],
-        "plant_vs_raw": plant_us / raw_us,
-        "fast_plant_vs_raw": fast_us / raw_us,
-        "closed_loop_vs_raw": closed_us / raw_us,
-        "closed_loop_vs_plant": closed_us / (fast_us if fast else plant_us),
-        "recording_overhead": recording,
-        "pose_recording_overhead": recording,
+        "plant_vs_raw": ratio("plant", "raw"),
+        "fast_plant_vs_raw": ratio("fast_plant", "raw") if fast else math.nan,
+        "closed_loop_vs_raw": ratio("closed", "raw"),
+        "closed_loop_vs_raw_q1": q1,
+        "closed_loop_vs_raw_q3": q3,
+        "closed_loop_vs_plant": ratio("closed", "fast_plant" if fast else "plant"),
+        "repeats": repeats,
+        "recording_overhead": ratio("closed", "closed_nopose") - 1.0,
+        "pose_recording_overhead": ratio("closed", "closed_nopose") - 1.0,
         "realtime_factor_closed_loop": 1e6 / (closed_us * steps / seconds) if closed_us > 0 else math.nan,
     }
     if startup:
-        out["startup_python_s"] = startup_seconds(_STARTUP_PYTHON, repeats)
-        out["startup_s"] = startup_seconds(_STARTUP_FAST, repeats) if fast else out["startup_python_s"]
+        out["startup_python_s"] = startup_seconds(_STARTUP_PYTHON, 3)
+        out["startup_s"] = startup_seconds(_STARTUP_FAST, 3) if fast else out["startup_python_s"]
         out["startup_fast_extra_s"] = out["startup_s"] - out["startup_python_s"]
         out["startup_cold_s"] = cold_startup_seconds() if fast else out["startup_python_s"]
     if sweep_runs > 0:
-        one, two, pool_s, note = _sweep(sweep_runs, seconds if sweep_duration_s is None else sweep_duration_s)
-        out["sweep_runs_per_s_1_worker"] = one
-        out["sweep_runs_per_s_2_workers"] = two
-        out["sweep_pool_startup_s"] = pool_s
-        out["sweep_speedup_2_workers"] = two / one if one > 0 else math.nan
-        out["sweep_note"] = note
+        out |= _sweep(sweep_runs, sweep_duration_s, sweep_repeats)
     return out

@@ -129,7 +129,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     bn = sub.add_parser("bench", help="measure µs per physics step: raw MuJoCo vs plant vs closed loop")
     _add_model(bn)
-    bn.add_argument("--seconds", type=_pos_float, default=5.0, help="simulated seconds per measurement")
+    bn.add_argument("--seconds", type=_pos_float, default=2.0, help="simulated seconds per measured run")
     bn.add_argument("--json", type=Path, default=None, help="also write the numbers as JSON")
     return ap
 

@@ -7,12 +7,11 @@ trajectory recorder) for metrics only.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from typing import NamedTuple
 
 
-@dataclass(frozen=True)
-class Measurement:
-    """Sensor readings at one sampling instant, as the hardware delivers them.
+class Measurement(NamedTuple):
+    """Sensor readings at one sampling instant, as the hardware delivers them (immutable).
 
     Attributes:
         t_s: sampling instant [s].

@@ -136,7 +136,7 @@ def simulate(
     if n_ticks < 1:
         raise ParameterError(f"duration_s = {duration_s} s is shorter than one sample ({ts} s)")
     m = km.model
-    d = mujoco.MjData(m)
+    d = km.scratch_data  # reset completely by initial_state below
     t_grid = np.arange(n_ticks + 1) * ts
     qh, _ = human(t_grid)
     if not np.all(np.isfinite(qh)):
@@ -168,8 +168,6 @@ def simulate(
     cyl = km.plugin_ids.cylinder
     stiff = km.mech.interface_stiffness_nm_rad
     pmax = hp.max_pressure_pa
-    ndiag = len(diag_names)
-    i_diag = len(CORE_COLUMNS) + len(EXTRA_COLUMNS) + len(MEAS_COLUMNS)
     qh_vel = np.diff(qh) / ts  # constant human velocity between samples: exact at the samples
     status, message = "completed", "ok"
     every = max(1, n_ticks // 100)
@@ -203,16 +201,14 @@ def simulate(
                     u_sat = pending.popleft()
                 ctrl[cyl] = u_sat
 
-                row = buf.row()
                 diag = controller.diagnostics()
-                # Same order as CORE_COLUMNS + EXTRA_COLUMNS + MEAS_COLUMNS.
-                row[:i_diag] = (
+                # One row, in the order CORE_COLUMNS + EXTRA_COLUMNS + MEAS_COLUMNS + ctrl_*.
+                buf.row()[:] = (
                     t, q, qvel.item(kd), qhk, f_true, p1, p2, u_sat, diag.get("x2d", math.nan),
                     diag.get("x2d_dot", math.nan), xv, cylinder_torque_nm(p1, p2, hp),
                     meas.q_rad, meas.qdot_rad_s, meas.f_hm_nm, meas.p1_pa, meas.p2_pa,
+                    *map(diag.__getitem__, diag_names),
                 )  # fmt: skip
-                if ndiag:
-                    row[i_diag:] = [diag[n] for n in diag_names]
                 if record_poses:
                     bpos, bquat, spos = buf.poses()
                     bpos[:] = xpos[body_ids]

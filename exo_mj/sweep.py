@@ -32,7 +32,7 @@ import tempfile
 import threading
 import time
 import zlib
-from collections.abc import Callable, Iterable, Iterator, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor
 from concurrent.futures import as_completed as _futures_as_completed
 from dataclasses import dataclass, field, fields
@@ -1007,29 +1007,76 @@ def _warm_worker(duration_s: float) -> float:
     return time.perf_counter() - t0
 
 
-def sweep_throughput(n_runs: int, duration_s: float, workers: int) -> tuple[float, float]:
+@dataclass
+class Throughput:
+    """What :func:`sweep_throughput` measured for one pool size."""
+
+    workers: int
+    runs_per_s: list[float]  #: steady-state rate of each repeat [runs/s]
+    startup_s: float  #: pool start-up + warm-up [s], paid once per sweep
+    shutdown_s: float  #: pool shutdown [s], paid once per sweep
+
+
+def sweep_throughput(
+    n_runs: int, duration_s: float, workers: Sequence[int] = (1, 2), repeats: int = 1
+) -> dict[int, Throughput]:
     """Steady-state runs per second of a Set3 FARC+C3 sweep over ``n_runs`` human seeds.
 
-    The process pool is started and every worker warmed up first (imports, model, native
-    plugin from numba's cache), then the whole :func:`run_sweep` call is timed — what a sweep
-    of many runs sees per run.  Returns (runs/s, pool start-up + warm-up wall time [s]); the
-    latter is paid once per sweep.
+    One process pool per entry of ``workers`` is started and every worker warmed up first
+    (imports, model, native plugin from numba's cache).  Then, ``repeats`` times, the same
+    sweep runs on each pool in turn, so that the pool sizes are compared seconds apart on a
+    machine whose speed drifts.  Each :func:`run_sweep` is timed from its call to the moment
+    its last row is recorded — what a sweep of many runs sees per run.  The fixed costs are
+    left out of the rate and reported instead: pool start-up + warm-up, and the pool's
+    shutdown at the end (≈ 0.3 s on the 2-core machine for 1 or 2 workers: the workers'
+    interpreters exiting), both paid once per sweep.
     """
     cfg = parse_sweep({
         "sweep": {"experiment": "set3", "duration_s": float(duration_s)},
         "grid": {"human_seed": list(range(int(n_runs)))},
     }, source="sweep_throughput")  # fmt: skip
-    t0 = time.perf_counter()
-    ex = LocalExecutor(workers)
-    # As many concurrent warm-ups as workers, so that every worker process is started.
-    for fut in [ex.submit(_warm_worker, 0.5) for _ in range(ex.workers)]:
-        fut.result()
-    startup = time.perf_counter() - t0
+    pools: dict[int, LocalExecutor] = {}
+    out: dict[int, Throughput] = {}
+    try:
+        for w in workers:
+            t0 = time.perf_counter()
+            pools[w] = ex = LocalExecutor(w)
+            # As many concurrent warm-ups as workers, so that every worker process is started.
+            for fut in [ex.submit(_warm_worker, 0.5) for _ in range(ex.workers)]:
+                fut.result()
+            out[w] = Throughput(w, [], time.perf_counter() - t0, math.nan)
+        for _ in range(repeats):
+            for w, ex in pools.items():
+                out[w].runs_per_s.append(_timed_sweep(cfg, ex, n_runs))
+    finally:
+        for w, ex in pools.items():
+            t0 = time.perf_counter()
+            ex.close()
+            if w in out:
+                out[w].shutdown_s = time.perf_counter() - t0
+    return out
+
+
+class _KeepOpen:
+    """An executor that run_sweep may close without closing the pool under it (reused)."""
+
+    def __init__(self, ex: LocalExecutor) -> None:
+        self._ex = ex
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._ex, name)
+
+    def close(self, *, cancel: bool = False) -> None:
+        if cancel:
+            self._ex.close(cancel=True)
+
+
+def _timed_sweep(cfg: SweepConfig, ex: LocalExecutor, n_runs: int) -> float:
+    """runs/s of one run_sweep of ``cfg`` on ``ex``, to the moment its last row is recorded."""
+    recorded: list[float] = []  # when each line was logged (one per recorded row, after the first)
     with tempfile.TemporaryDirectory(prefix="exo_mj_sweep_bench_") as d:
         t0 = time.perf_counter()
-        res = run_sweep(cfg, d, executor=ex, log=None)
-        wall = time.perf_counter() - t0
-    ex.close()
+        res = run_sweep(cfg, d, executor=_KeepOpen(ex), log=lambda _line: recorded.append(time.perf_counter()))
     if len(res.rows) != n_runs or res.failed:
         raise RuntimeError(f"throughput sweep did not complete: {len(res.rows)}/{n_runs} rows, {res.failed} failed")
-    return n_runs / wall, startup
+    return n_runs / (recorded[-1] - t0)

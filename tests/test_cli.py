@@ -188,7 +188,7 @@ def test_bench_reports_ratios():
     """Structure and sanity only (speed is measured by the benchmark, not asserted)."""
     from exo_mj.bench import run_bench
 
-    out = run_bench(seconds=0.2, repeats=1)
+    out = run_bench(seconds=0.2, repeats=1, sweep_runs=2, sweep_duration_s=0.2, sweep_repeats=1)
     for key in ("raw_us_per_step", "plant_us_per_step", "closed_loop_us_per_step"):
         assert out[key] > 0
     assert out["plant_vs_raw"] == pytest.approx(out["plant_us_per_step"] / out["raw_us_per_step"])

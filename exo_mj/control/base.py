@@ -19,7 +19,9 @@ return, which drives the knee towards negative q (q̇ < 0).
 Rules a controller keeps, so that runs are reproducible bit for bit:
 
 * all changing state (integrators, filter states, adaptive estimates) lives in one
-  explicit state object, a dataclass, which ``reset`` rebuilds from scratch;
+  explicit, immutable state record, which ``reset`` rebuilds from scratch and ``update``
+  replaces (the built-in controllers use NamedTuples: they are rebuilt every sample, and a
+  NamedTuple costs about half of a frozen dataclass to build);
 * no global state and no random numbers: the same measurements give the same commands;
 * ``diagnostics()`` returns the values of the last update under a fixed set of keys, which
   is available before the first update as the ``diagnostic_names`` attribute (values are

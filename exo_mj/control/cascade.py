@@ -7,8 +7,9 @@
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass, fields
-from typing import Any
+import math
+from dataclasses import fields
+from typing import Any, NamedTuple
 
 from exo_mj.control.base import config_dict, jsonable, nan_diagnostics
 from exo_mj.control.force_loop import ForceLoop, ForceLoopOutput, ForceLoopState
@@ -36,27 +37,25 @@ DIAGNOSTIC_NAMES: tuple[str, ...] = (
 Reference = Callable[[float], tuple[float, float]]  #: t [s] → (x2d [rad], ẋ2d [rad/s])
 
 
+_NAN = math.nan
+
+
 def _diagnostics(
     force: ForceLoopOutput | None, x2d: float, x2d_dot: float, motion: MotionOutput
 ) -> dict[str, float]:
-    d = nan_diagnostics(DIAGNOSTIC_NAMES)
-    if force is not None:
-        d.update(
-            x1=force.x1_nm_s,
-            z1=force.z1_nm_s,
-            alpha1=force.alpha1_rad,
-            theta_hat_1=force.theta_hat_1_nm_rad,
-            theta_hat_2=force.theta_hat_2_nm,
-        )
-    d.update(
-        x2d=x2d, x2d_dot=x2d_dot, z2=motion.z2_rad, theta_hat_e=motion.theta_hat_e,
-        u_raw=motion.u_raw, u=motion.u,
-    )
-    return d
+    """The DIAGNOSTIC_NAMES dict of one update (built directly: it runs every sample)."""
+    if force is None:
+        x1 = z1 = alpha1 = th1 = th2 = _NAN
+    else:
+        x1, z1, alpha1, th1, th2 = force
+    return {
+        "x1": x1, "z1": z1, "alpha1": alpha1, "x2d": x2d, "x2d_dot": x2d_dot,
+        "z2": motion.z2_rad, "theta_hat_1": th1, "theta_hat_2": th2,
+        "theta_hat_e": motion.theta_hat_e, "u_raw": motion.u_raw, "u": motion.u,
+    }  # fmt: skip
 
 
-@dataclass(frozen=True)
-class CascadeState:
+class CascadeState(NamedTuple):
     """All changing state of a :class:`CascadeController`."""
 
     force: ForceLoopState

@@ -8,8 +8,7 @@ JSON configuration. Reuse the motion loops of :mod:`exo_mj.control.motion_loops`
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 from exo_mj.control.base import config_dict, nan_diagnostics
 from exo_mj.control.motion_loops import PIDFeedforwardLoop, PIDState
@@ -17,8 +16,7 @@ from exo_mj.measurement import Measurement
 from exo_mj.params import ParameterError
 
 
-@dataclass(frozen=True)
-class AdmittanceState:
+class AdmittanceState(NamedTuple):
     x2d_rad: float  #: virtual joint angle [rad]
     x2d_dot_rad_s: float  #: virtual joint velocity [rad/s]
     motion: PIDState

@@ -29,8 +29,7 @@ def zero_x1d(t_s: float) -> tuple[float, float]:
     return 0.0, 0.0
 
 
-@dataclass(frozen=True)
-class ForceLoopState:
+class ForceLoopState(NamedTuple):
     """Changing state of the force loop: the force integral and β̂ = [θ̂1, θ̂2]."""
 
     x1_nm_s: float  #: x1 = ∫ f_hm dt from the sampled torque [N·m·s]
@@ -103,8 +102,8 @@ class ForceLoop:
     delta1_nm: float | None = None  #: δ1 ≥ sup|Δ1| [N·m]; required by "smooth"
     x1d: Callable[[float], tuple[float, float]] = zero_x1d  #: t → (x1d [N·m·s], ẋ1d [N·m])
     theta2_from_first_sample: bool = True  #: θ̂2(0) = θ̂1·q0 + f0, else the nominal Δ̂1n
-    _lo: np.ndarray = field(init=False, repr=False, compare=False)
-    _hi: np.ndarray = field(init=False, repr=False, compare=False)
+    _lo: tuple[float, float] = field(init=False, repr=False, compare=False)  #: (θ1min, θ2min)
+    _hi: tuple[float, float] = field(init=False, repr=False, compare=False)  #: (θ1max, θ2max)
 
     def __post_init__(self) -> None:
         positive, nonneg = Range(0.0, math.inf, lo_open=True), Range(0.0, math.inf)
@@ -134,8 +133,9 @@ class ForceLoop:
             raise ParameterError(f"ForceLoop.robust1 = {self.robust1!r}; valid: {ROBUST_OPTIONS}")
         if self.robust1 == "smooth":
             check_smooth_terms(self, "eps1_n2m2s", "delta1_nm")
-        object.__setattr__(self, "_lo", lo)
-        object.__setattr__(self, "_hi", hi)
+        # Python floats: the step runs every sample, and numpy scalars are slow there.
+        object.__setattr__(self, "_lo", (float(lo[0]), float(lo[1])))
+        object.__setattr__(self, "_hi", (float(hi[0]), float(hi[1])))
 
     def initial_state(self, q0_rad: float, f0_nm: float) -> ForceLoopState:
         """x1 = 0, θ̂1 = K̂ and θ̂2 from the first sample (q0, f0) or the nominal model."""
@@ -153,30 +153,33 @@ class ForceLoop:
         saturates, when z1 no longer measures the parameter error).  α1 is clamped to
         [alpha1_min_rad, alpha1_max_rad]: a reference outside the joint range cannot be met.
         """
-        x1 = state.x1_nm_s + self.sample_time_s * f_hm_nm
+        ts = self.sample_time_s
+        x1 = state.x1_nm_s + ts * f_hm_nm
         x1d, x1d_dot = self.x1d(t_s)
         z1 = x1 - x1d
         th1, th2 = state.theta_hat
         alpha1a = -(x1d_dot - th2) / th1
-        phi1 = (-alpha1a, 1.0)
+        phi1_a = -alpha1a  # φ1 = [−α1a, 1]
         g_a, g_b = self.gamma_theta1_per_rad2_s2, self.gamma_theta2_per_s2
-        k1s = self.g1 * ((g_a * phi1[0]) ** 2 + g_b**2) + self.k1_per_s
+        k1s = self.k1_per_s
+        if self.g1:
+            k1s += self.g1 * ((g_a * phi1_a) ** 2 + g_b**2)
         if self.robust1 == "smooth":
-            theta_m = self._hi - self._lo
-            h1 = math.hypot(*theta_m) * math.hypot(*phi1) + self.delta1_nm
+            (lo1, lo2), (hi1, hi2) = self._lo, self._hi
+            h1 = math.hypot(hi1 - lo1, hi2 - lo2) * math.hypot(phi1_a, 1.0) + self.delta1_nm
             k1s += h1 * h1 / (4.0 * self.eps1_n2m2s)
         alpha1 = alpha1a + k1s * z1 / self.theta1_min_nm_rad
         alpha1 = min(max(alpha1, self.alpha1_min_rad), self.alpha1_max_rad)
-        tau1 = (self.omega1 * phi1[0] * z1, self.omega1 * z1)
-        ts, lo, hi = self.sample_time_s, self._lo, self._hi
-        theta_next = (
-            (
-                projected_update(th1, g_a * tau1[0], float(lo[0]), float(hi[0]), ts),
-                projected_update(th2, g_b * tau1[1], float(lo[1]), float(hi[1]), ts),
+        if adapt:
+            # τ1 = ω1·φ1·z1
+            lo, hi = self._lo, self._hi
+            tau_a, tau_b = self.omega1 * phi1_a * z1, self.omega1 * z1
+            theta_next = (
+                projected_update(th1, g_a * tau_a, lo[0], hi[0], ts) if g_a else th1,
+                projected_update(th2, g_b * tau_b, lo[1], hi[1], ts) if g_b else th2,
             )
-            if adapt
-            else (th1, th2)
-        )
+        else:
+            theta_next = (th1, th2)
         return (
             ForceLoopState(x1, theta_next),
             ForceLoopOutput(x1, z1, alpha1, th1, th2),

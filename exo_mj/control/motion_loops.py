@@ -55,8 +55,7 @@ def _saturate(u_raw: float, limit: float) -> float:
     return min(max(u_raw, -limit), limit)
 
 
-@dataclass(frozen=True)
-class PIDState:
+class PIDState(NamedTuple):
     z2_integral_rad_s: float  #: ∫z2 dt [rad·s]; stays 0 when ki = 0
 
 
@@ -114,8 +113,7 @@ class PIDFeedforwardLoop:
         return config_dict(self, exclude=("nominal",))
 
 
-@dataclass(frozen=True)
-class ARCState:
+class ARCState(NamedTuple):
     theta_hat_e: float  #: θ̂e, estimate of the constant lumped disturbance [rad/s³]
 
 
@@ -197,9 +195,11 @@ class ARCMotionLoop:
         m = self.nominal
         x2 = meas.q_rad
         z2 = x2 - x2d_rad
-        sigma, phi2 = m.sigma_1_m2(x2), m.phi2_s2(x2)
+        sigma, phi2 = m.sigma_phi2(x2)
         th_e, th_max = state.theta_hat_e, self.theta_e_max_rad_s3
-        k2s = self.g2 * (self.gamma2_per_s6 * phi2) ** 2 + self.k2_per_s
+        k2s = self.k2_per_s
+        if self.g2:
+            k2s += self.g2 * (self.gamma2_per_s6 * phi2) ** 2
         if self.robust2 == "smooth":
             h2 = abs(phi2) * 2.0 * th_max + self.delta2_rad_s
             k2s += h2 * h2 / (4.0 * self.eps2_rad2_per_s)
@@ -208,7 +208,7 @@ class ARCMotionLoop:
             x2, meas.p1_pa, meas.p2_pa, alpha2 >= 0.0, self.min_dp_fraction * m.supply_pressure_pa
         )
         u_raw = alpha2 / gain
-        if abs(u_raw) <= m.valve_limit:
+        if self.gamma2_per_s6 and abs(u_raw) <= m.valve_limit:
             rate = self.gamma2_per_s6 * self.omega2 * phi2 * z2
             state = ARCState(projected_update(th_e, rate, -th_max, th_max, self.sample_time_s))
         return state, MotionOutput(z2, th_e, u_raw, _saturate(u_raw, m.valve_limit))

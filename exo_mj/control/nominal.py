@@ -104,15 +104,18 @@ class NominalModel:
             self.area_1_m2**2 / v1 + self.area_2_m2**2 / v2
         ) + self.gravity_1_s2 * math.cos(x2_rad)
 
+    def sigma_phi2(self, x2_rad: float) -> tuple[float, float]:
+        """(σ(x2) [1/m²], φ2(x2) [s²]) of Eq. 6, sharing one evaluation of D(x2)."""
+        d = self.omega_n_sq_1_s2(x2_rad)
+        return -self.inv_inertia_1_kg_m2 * self.moment_arm_m * self.bulk_modulus_pa / d, 1.0 / d
+
     def sigma_1_m2(self, x2_rad: float) -> float:
         """σ(x2) = −θ3·h·θ8 / D(x2) [1/m²] (Eq. 6): velocity per unit load flow Q_L."""
-        return -self.inv_inertia_1_kg_m2 * self.moment_arm_m * self.bulk_modulus_pa / (
-            self.omega_n_sq_1_s2(x2_rad)
-        )
+        return self.sigma_phi2(x2_rad)[0]
 
     def phi2_s2(self, x2_rad: float) -> float:
         """φ2(x2) = 1 / D(x2) [s²] (Eq. 6): velocity per unit lumped disturbance θe."""
-        return 1.0 / self.omega_n_sq_1_s2(x2_rad)
+        return self.sigma_phi2(x2_rad)[1]
 
     def valve_gain_m2_s(
         self, x2_rad: float, p1_pa: float, p2_pa: float, opening_positive: bool, min_dp_pa: float

@@ -6,8 +6,9 @@ motion loops need, and (2) keeps the high-level bandwidth below the low-level on
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from scipy.linalg import expm
@@ -16,10 +17,23 @@ from exo_mj.control.base import config_dict
 from exo_mj.params import Range, _check
 
 
-@dataclass(frozen=True)
-class FilterState:
+class FilterState(NamedTuple):
     x2d_rad: float  #: x2d, position reference [rad]
     x2d_dot_rad_s: float  #: ẋ2d, velocity reference [rad/s]
+
+
+@functools.lru_cache(maxsize=64)
+def _discretise(
+    omega_f_rad_s: float, zeta_f: float, ts_s: float
+) -> tuple[tuple[float, float, float, float], tuple[float, float]]:
+    """(Φ as (φ00, φ01, φ10, φ11), Γ) of the filter at ts, from one matrix exponential
+    (cached: a sweep builds the same filter for every run, and expm costs ~0.1 ms)."""
+    w, z = omega_f_rad_s, zeta_f
+    m = np.zeros((3, 3))
+    m[0, 1] = 1.0
+    m[1, :] = (-w * w, -2.0 * z * w, w * w)
+    e = expm(m * ts_s)
+    return (float(e[0, 0]), float(e[0, 1]), float(e[1, 0]), float(e[1, 1])), (float(e[0, 2]), float(e[1, 2]))
 
 
 @dataclass(frozen=True)
@@ -52,13 +66,9 @@ class ReferenceFilter:
                 "zeta_f": Range(0.0, 100.0, lo_open=True),
             },
         )
-        w, z = self.omega_f_rad_s, self.zeta_f
-        m = np.zeros((3, 3))
-        m[0, 1] = 1.0
-        m[1, :] = (-w * w, -2.0 * z * w, w * w)
-        e = expm(m * self.sample_time_s)
-        object.__setattr__(self, "_phi", (e[0, 0], e[0, 1], e[1, 0], e[1, 1]))
-        object.__setattr__(self, "_gamma", (e[0, 2], e[1, 2]))
+        phi, gamma = _discretise(self.omega_f_rad_s, self.zeta_f, self.sample_time_s)
+        object.__setattr__(self, "_phi", phi)
+        object.__setattr__(self, "_gamma", gamma)
 
     def initial_state(self, q_rad: float) -> FilterState:
         """At rest at the measured angle, so the first command does not jump."""
