@@ -117,9 +117,9 @@ def run_bench(
     repeats: int = 15,
     *,
     startup: bool = True,
-    sweep_runs: int = 12,
-    sweep_duration_s: float = 5.0,
-    sweep_repeats: int = 3,
+    sweep_runs: int = 16,
+    sweep_duration_s: float = 3.0,
+    sweep_repeats: int = 7,
 ) -> dict[str, float | int | str]:
     """Measure the plant and the loop (see the module docstring).
 

@@ -202,19 +202,18 @@ def simulate(
                 ctrl[cyl] = u_sat
 
                 diag = controller.diagnostics()
-                # One row, in the order CORE_COLUMNS + EXTRA_COLUMNS + MEAS_COLUMNS + ctrl_*.
-                buf.row()[:] = (
-                    t, q, qvel.item(kd), qhk, f_true, p1, p2, u_sat, diag.get("x2d", math.nan),
-                    diag.get("x2d_dot", math.nan), xv, cylinder_torque_nm(p1, p2, hp),
-                    meas.q_rad, meas.qdot_rad_s, meas.f_hm_nm, meas.p1_pa, meas.p2_pa,
-                    *map(diag.__getitem__, diag_names),
-                )  # fmt: skip
-                if record_poses:
+                if record_poses:  # poses first: they go with the row appended next
                     bpos, bquat, spos = buf.poses()
                     bpos[:] = xpos[body_ids]
                     bquat[:] = xquat[body_ids]
                     spos[:] = site_xpos[site_ids]
-                buf.commit()
+                # One row, in the order CORE_COLUMNS + EXTRA_COLUMNS + MEAS_COLUMNS + ctrl_*.
+                buf.append([
+                    t, q, qvel.item(kd), qhk, f_true, p1, p2, u_sat, diag.get("x2d", math.nan),
+                    diag.get("x2d_dot", math.nan), xv, cylinder_torque_nm(p1, p2, hp),
+                    meas.q_rad, meas.qdot_rad_s, meas.f_hm_nm, meas.p1_pa, meas.p2_pa,
+                    *map(diag.__getitem__, diag_names),
+                ])  # fmt: skip
 
                 mujoco.mj_step(m, d, nstep=nsub)
 

@@ -1,12 +1,13 @@
 """In-memory record of one run at the control rate.
 
-The simulation loop appends one row per control tick into preallocated numpy
-buffers (no Python lists, no logging calls inside the loop); writers for CSV,
-JSON and Rerun read the finished :class:`Trajectory`.
+The simulation loop appends one row per control tick into a flat float buffer and
+preallocated pose arrays (no logging calls inside the loop); writers for CSV, JSON
+and Rerun read the finished :class:`Trajectory`.
 """
 
 from __future__ import annotations
 
+from array import array
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -79,7 +80,8 @@ class Trajectory:
 
 
 class TrajectoryBuffer:
-    """Preallocated row buffer; ``append`` costs one numpy row copy per tick."""
+    """Row recorder: scalar rows go into one growing ``array('d')`` (``append`` of a list of
+    floats costs half of a numpy row assignment), poses into preallocated numpy arrays."""
 
     def __init__(
         self,
@@ -92,33 +94,37 @@ class TrajectoryBuffer:
             raise ValueError(f"duplicate column names in {column_names}")
         self.column_names = tuple(column_names)
         self.index = {n: i for i, n in enumerate(self.column_names)}
-        self._data = np.full((capacity, len(column_names)), np.nan)
+        self._rows = array("d")
         self.body_names = tuple(body_names)
         self.site_names = tuple(site_names)
-        self._bpos = np.zeros((capacity, len(body_names), 3))
-        self._bquat = np.zeros((capacity, len(body_names), 4))
-        self._spos = np.zeros((capacity, len(site_names), 3))
+        self._capacity = capacity
+        self._bpos = np.zeros((capacity if body_names else 0, len(body_names), 3))
+        self._bquat = np.zeros((capacity if body_names else 0, len(body_names), 4))
+        self._spos = np.zeros((capacity if site_names else 0, len(site_names), 3))
         self.n = 0
 
     @property
     def capacity(self) -> int:
-        return self._data.shape[0]
+        return self._capacity
 
-    def row(self) -> np.ndarray:
-        """The next row to fill (a view); call :meth:`commit` once it is filled."""
-        return self._data[self.n]
+    def append(self, values: list[float]) -> None:
+        """Add one row: a list with one float per column, in ``column_names`` order."""
+        if len(values) != len(self.column_names):
+            raise ValueError(f"row of {len(values)} values for {len(self.column_names)} columns")
+        if self.n >= self._capacity:
+            raise IndexError(f"TrajectoryBuffer is full ({self._capacity} rows)")
+        self._rows.fromlist(values)
+        self.n += 1
 
     def poses(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Views of the next row's body positions, quaternions and site positions."""
+        """Views of the pose slots of the row that the next :meth:`append` adds."""
         return self._bpos[self.n], self._bquat[self.n], self._spos[self.n]
-
-    def commit(self) -> None:
-        self.n += 1
 
     def trajectory(self) -> Trajectory:
         """A copy of the rows filled so far (works on a partial, interrupted run)."""
         n = self.n
-        cols = {name: self._data[:n, i].copy() for name, i in self.index.items()}
+        data = np.frombuffer(self._rows, dtype=np.float64).reshape(n, len(self.column_names))
+        cols = {name: data[:, i].copy() for name, i in self.index.items()}
         return Trajectory(
             columns=cols,
             body_names=self.body_names,

@@ -143,3 +143,24 @@ def test_payload_stability_limit_of_the_paper_gains(payload_kg, stable):
         assert v_rms < 0.1
     else:
         assert v_rms > 0.3
+
+
+def test_reused_mjdata_gives_bit_identical_runs():
+    """simulate() reuses one MjData per model (KneeExoModel.scratch_data); mj_resetDataKeyframe
+    must restore all of it. A run on a fresh model, the same run after a different run on the
+    same model (other seed, other controller, a diverging-free but different state), and again:
+    all equal to the last bit (tolerance 0)."""
+    human = human_motion(7, 2.0)
+
+    def run(km, high="farc", low="c3", seed=0):
+        return simulate(km, make_controller(high, low, km.hyd), human, duration_s=2.0, seed=seed).trajectory
+
+    fresh = run(load_model())
+    km = load_model()
+    first = run(km)
+    run(km, "fdrc", "c1", seed=5)  # dirties the scratch data with another state
+    again = run(km)
+    for name in fresh.columns:
+        np.testing.assert_array_equal(first[name], fresh[name], err_msg=name)
+        np.testing.assert_array_equal(again[name], fresh[name], err_msg=name)
+    np.testing.assert_array_equal(again.body_pos_m, fresh.body_pos_m)

@@ -330,3 +330,19 @@ def test_logging_6000_rows_is_fast(tmp_path, scene):
     elapsed = time.perf_counter() - t0
     assert elapsed < 1.0, f"logging 6000 rows took {elapsed:.3f} s"
     assert record.read_rrd_scalars(tmp_path / "big.rrd")["joint/q"][1].shape == (6000,)
+
+
+def test_trajectory_buffer_rows_and_limits():
+    """Rows come back column by column as appended (exactly); a short row and a row beyond
+    the capacity are refused with a message, and what was appended before stays."""
+    from exo_mj.trajectory import TrajectoryBuffer
+
+    buf = TrajectoryBuffer(("t_s", "a"), capacity=2)
+    buf.append([0.0, 1.5])
+    with pytest.raises(ValueError, match="1 values for 2 columns"):
+        buf.append([0.01])
+    buf.append([0.01, -2.0])
+    with pytest.raises(IndexError, match="full"):
+        buf.append([0.02, 3.0])
+    tr = buf.trajectory()
+    assert tr.n == 2 and tr["a"].tolist() == [1.5, -2.0] and tr.t_s.tolist() == [0.0, 0.01]
