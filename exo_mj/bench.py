@@ -5,14 +5,17 @@
 * plant: the same call with the Python hydraulic plugin installed, valve held open;
 * fast plant: the same with the native plugin (exo_mj.fastpath, numba), if numba is installed;
 * closed loop: the full loop of exo_mj.sim (FARC+C3 at 100 Hz, sensors, recording) with the
-  native plugin if available (``closed_loop_py_us_per_step``: with the Python plugin);
+  native plugin and the native fused controller if numba is installed
+  (``closed_loop_py_us_per_step``: the readable path, Python plugin and generic controller);
 * recording overhead: the closed loop recording poses for the 3D view against not recording
   them (the per-tick trajectory is the loop's output and is always recorded);
-* start-up: a fresh interpreter importing what a run needs, plus loading the native
-  callbacks from numba's on-disk cache (``startup_s``; ``startup_python_s`` without the
-  native path) or, with an empty cache, compiling them (``startup_cold_s``, a first run);
-* sweep throughput: ``exo_mj.sweep.sweep_throughput`` with 1 and 2 worker processes, if
-  that function exists.
+* start-up: a fresh interpreter importing what a run needs, plus loading the native plugin
+  callbacks and the native controller from numba's on-disk cache (``startup_s``;
+  ``startup_python_s`` without the native path) or, with an empty cache, compiling them
+  (``startup_cold_s``, a first run);
+* sweep throughput: ``exo_mj.sweep.sweep_throughput``, steady-state runs/s with 1 and 2
+  worker processes, alternating pool sizes over ``sweep_repeats`` sweeps; the speed-up is
+  the median of the per-repeat ratios.
 
 The machines are shared and their speed drifts by tens of per cent over seconds, so a ratio
 of two numbers measured seconds apart is mostly noise.  Every repeat therefore runs each
@@ -43,7 +46,9 @@ from .model import KneeExoModel, load_model
 from .sim import initial_state, simulate
 
 _STARTUP_PYTHON = "import exo_mj.sim, exo_mj.control"
-_STARTUP_FAST = _STARTUP_PYTHON + "; import exo_mj.fastpath as f; f.warm_up()"
+_STARTUP_FAST = (
+    _STARTUP_PYTHON + "; import exo_mj.fastpath as f; f.warm_up(); import exo_mj.control.native as c; c.warm_up()"
+)
 
 
 def _interleaved_times(variants: dict[str, Callable[[], None]], repeats: int) -> dict[str, list[float]]:
@@ -150,10 +155,13 @@ def run_bench(
     cfg = configure("set3", duration_s=seconds)
     human = human_motion(cfg.seed, seconds)
 
-    def closed(fast_plugin: bool, record_poses: bool):
+    def closed(fast: bool, record_poses: bool):
         def run():
-            ctrl = make_controller("farc", "c3", km.hyd)
-            with _plugin_kind(fast_plugin):
+            # fast: native plugin and the fused native controller; else the readable Python path.
+            ctrl = make_controller("farc", "c3", km.hyd, native=fast) if fast else make_controller(
+                "farc", "c3", km.hyd, fused=False
+            )
+            with _plugin_kind(fast):
                 simulate(km, ctrl, human, duration_s=seconds, record_poses=record_poses)
 
         return run

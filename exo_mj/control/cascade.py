@@ -6,16 +6,28 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import importlib.util
 import math
+from collections.abc import Callable
 from dataclasses import fields
 from typing import Any, NamedTuple
 
+import numpy as np
+
 from exo_mj.control.base import config_dict, jsonable, nan_diagnostics
-from exo_mj.control.force_loop import ForceLoop, ForceLoopOutput, ForceLoopState
-from exo_mj.control.motion_loops import ARCMotionLoop, MotionLoop, MotionOutput, PIDFeedforwardLoop
+from exo_mj.control.force_loop import ForceLoop, ForceLoopOutput, ForceLoopState, force_loop_law
+from exo_mj.control.motion_loops import (
+    ARCMotionLoop,
+    ARCState,
+    MotionLoop,
+    MotionOutput,
+    PIDFeedforwardLoop,
+    PIDState,
+    arc_law,
+    pid_law,
+)
 from exo_mj.control.nominal import NominalModel
-from exo_mj.control.reference_filter import FilterState, ReferenceFilter
+from exo_mj.control.reference_filter import FilterState, ReferenceFilter, filter_law
 from exo_mj.measurement import Measurement
 from exo_mj.params import HydraulicParams, ParameterError
 
@@ -69,12 +81,30 @@ class CascadeController:
     Per update: x1 integrates f_hm, the force loop gives α1, the filter turns α1 into
     (x2d, ẋ2d), and the motion loop gives u. All three components must share one sample
     time and one :class:`NominalModel`.
+
+    Two ways to run the same composition, with bit-identical results
+    (tests/test_control_native.py):
+
+    * generic: calls the components' ``step`` methods; any :class:`MotionLoop` works;
+    * fused (default when the components are the built-in ForceLoop, ReferenceFilter and
+      ARCMotionLoop or PIDFeedforwardLoop): one call per sample of :func:`cascade_arc_law` or
+      :func:`cascade_pid_law`, the same laws composed on floats, compiled by numba when it is
+      installed (``native=None``; True requires it, False runs the Python functions).  The
+      state then lives in a float vector, and ``state`` builds the :class:`CascadeState` from it
+      when asked.  The fused path exists for speed: the Python call layers of the generic path
+      cost about as much per sample as 40 physics steps of the plant's hydraulics.
     """
 
     diagnostic_names = DIAGNOSTIC_NAMES
 
     def __init__(
-        self, force_loop: ForceLoop, reference_filter: ReferenceFilter, motion_loop: MotionLoop
+        self,
+        force_loop: ForceLoop,
+        reference_filter: ReferenceFilter,
+        motion_loop: MotionLoop,
+        *,
+        fused: bool = True,
+        native: bool | None = None,
     ) -> None:
         ts = {force_loop.sample_time_s, reference_filter.sample_time_s, motion_loop.sample_time_s}
         if len(ts) != 1:
@@ -84,37 +114,58 @@ class CascadeController:
         self.force_loop, self.reference_filter, self.motion_loop = (
             force_loop, reference_filter, motion_loop,
         )
-        self.state: CascadeState | None = None
+        self._state: CascadeState | None = None
         self._saturated = False
         self._diag = nan_diagnostics(DIAGNOSTIC_NAMES)
+        self._fused = _FusedCascade.build(force_loop, reference_filter, motion_loop, native) if fused else None
+
+    @property
+    def fused(self) -> str:
+        """How updates run: "generic", "fused (python)" or "fused (native)"."""
+        if self._fused is None:
+            return "generic"
+        return f"fused ({'native' if self._fused.native else 'python'})"
+
+    @property
+    def state(self) -> CascadeState | None:
+        """All changing state after the last update (None before reset)."""
+        if self._fused is not None:
+            return self._fused.state()
+        return self._state
 
     def reset(self, meas: Measurement) -> None:
         """x1 = 0, β̂ = β̂(0) (see ForceLoop), filter at rest at the measured q, θ̂e = 0."""
         self._saturated = False
-        self.state = CascadeState(
+        self._state = CascadeState(
             self.force_loop.initial_state(meas.q_rad, meas.f_hm_nm),
             self.reference_filter.initial_state(meas.q_rad),
             self.motion_loop.initial_state(),
         )
         self._diag = nan_diagnostics(DIAGNOSTIC_NAMES)
+        if self._fused is not None:
+            self._fused.reset(self._state)
 
     def update(self, meas: Measurement) -> float:
-        if self.state is None:
+        if self._fused is not None:
+            return self._fused.update(meas)
+        if self._state is None:
             raise RuntimeError("CascadeController.update called before reset")
         # Anti-windup: hold β̂ while the previous command saturated.
         force_state, force = self.force_loop.step(
-            self.state.force, meas.t_s, meas.f_hm_nm, adapt=not self._saturated
+            self._state.force, meas.t_s, meas.f_hm_nm, adapt=not self._saturated
         )
-        ref = self.reference_filter.step(self.state.filter, force.alpha1_rad)
+        ref = self.reference_filter.step(self._state.filter, force.alpha1_rad)
         motion_state, motion = self.motion_loop.step(
-            self.state.motion, meas, ref.x2d_rad, ref.x2d_dot_rad_s
+            self._state.motion, meas, ref.x2d_rad, ref.x2d_dot_rad_s
         )
-        self.state = CascadeState(force_state, ref, motion_state)
+        self._state = CascadeState(force_state, ref, motion_state)
         self._saturated = motion.u != motion.u_raw
         self._diag = _diagnostics(force, ref.x2d_rad, ref.x2d_dot_rad_s, motion)
         return motion.u
 
     def diagnostics(self) -> dict[str, float]:
+        if self._fused is not None:
+            return self._fused.diagnostics()
         return dict(self._diag)
 
     def config_dict(self) -> dict[str, Any]:
@@ -125,6 +176,99 @@ class CascadeController:
             "reference_filter": self.reference_filter.config_dict(),
             "motion_loop": {"type": type(self.motion_loop).__name__, **self.motion_loop.config_dict()},
         }
+
+
+# -- the fused update -------------------------------------------------------------------------
+# State vector s of the fused laws: [x1, θ̂1, θ̂2, x2d, ẋ2d, motion state, saturated (0/1)],
+# the motion state being θ̂e (C2/C3) or ∫z2 dt (C1).
+
+
+def cascade_arc_law(s, f_hm_nm, q_rad, p1_pa, p2_pa, x1d, x1d_dot, pf, pr, pm, n):
+    """One update of force loop → filter → C2/C3 (the composition of CascadeController.update).
+
+    Updates ``s`` in place and returns the values of DIAGNOSTIC_NAMES; pf, pr, pm are the
+    components' ``law_params``, n the ``NominalModel.vector``.
+    """
+    th1, th2, th_e = s[1], s[2], s[5]
+    x1, z1, alpha1, th1n, th2n = force_loop_law(s[0], th1, th2, f_hm_nm, x1d, x1d_dot, s[6] == 0.0, pf)
+    x2d, x2d_dot = filter_law(s[3], s[4], alpha1, pr)
+    z2, u_raw, u, th_e_next = arc_law(q_rad, x2d, x2d_dot, p1_pa, p2_pa, th_e, pm, n)
+    s[0], s[1], s[2], s[3], s[4], s[5] = x1, th1n, th2n, x2d, x2d_dot, th_e_next
+    s[6] = 1.0 if u != u_raw else 0.0
+    return x1, z1, alpha1, x2d, x2d_dot, z2, th1, th2, th_e, u_raw, u
+
+
+def cascade_pid_law(s, f_hm_nm, q_rad, qdot_rad_s, x1d, x1d_dot, pf, pr, pm):
+    """As :func:`cascade_arc_law` with C1 as the motion loop (θ̂e is NaN)."""
+    th1, th2 = s[1], s[2]
+    x1, z1, alpha1, th1n, th2n = force_loop_law(s[0], th1, th2, f_hm_nm, x1d, x1d_dot, s[6] == 0.0, pf)
+    x2d, x2d_dot = filter_law(s[3], s[4], alpha1, pr)
+    z2, u_raw, u, integral = pid_law(q_rad, qdot_rad_s, x2d, x2d_dot, s[5], pm)
+    s[0], s[1], s[2], s[3], s[4], s[5] = x1, th1n, th2n, x2d, x2d_dot, integral
+    s[6] = 1.0 if u != u_raw else 0.0
+    return x1, z1, alpha1, x2d, x2d_dot, z2, th1, th2, math.nan, u_raw, u
+
+
+class _FusedCascade:
+    """State vector, parameter vectors and the fused law of one CascadeController."""
+
+    def __init__(self, force_loop: ForceLoop, motion_loop: Any, arc: bool, native: bool, law: Callable, params):
+        self.force_loop, self.arc, self.native, self.law, self.params = force_loop, arc, native, law, params
+        self.motion_state = ARCState if arc else PIDState
+        self.s: Any = None
+        self.values: tuple[float, ...] | None = None
+
+    @classmethod
+    def build(cls, force_loop, reference_filter, motion_loop, native: bool | None) -> _FusedCascade | None:
+        """The fused path for built-in components (exact types: a subclass may change ``step``), else None."""
+        if type(force_loop) is not ForceLoop or type(reference_filter) is not ReferenceFilter:
+            return None
+        if type(motion_loop) not in (ARCMotionLoop, PIDFeedforwardLoop):
+            return None
+        arc = type(motion_loop) is ARCMotionLoop
+        if native is None:
+            native = importlib.util.find_spec("numba") is not None
+        params = [force_loop.law_params, reference_filter.law_params, motion_loop.law_params]
+        if arc:
+            params.append(motion_loop.nominal.vector)
+        if native:
+            try:
+                from exo_mj.control import native as compiled
+            except ImportError as exc:
+                raise ImportError(f"the native controller path needs numba: pip install 'exo-mj[fast]' ({exc})") from None
+            law = compiled.cascade_arc if arc else compiled.cascade_pid
+            params = [np.array(p, dtype=np.float64) for p in params]
+        else:
+            law = cascade_arc_law if arc else cascade_pid_law
+        return cls(force_loop, motion_loop, arc, native, law, tuple(params))
+
+    def reset(self, state: CascadeState) -> None:
+        f, r, m = state
+        s = [f.x1_nm_s, *f.theta_hat, r.x2d_rad, r.x2d_dot_rad_s, m[0], 0.0]
+        self.s = np.array(s, dtype=np.float64) if self.native else s
+        self.values = None
+
+    def update(self, meas: Measurement) -> float:
+        if self.s is None:
+            raise RuntimeError("CascadeController.update called before reset")
+        x1d, x1d_dot = self.force_loop.x1d(meas.t_s)
+        if self.arc:
+            v = self.law(self.s, meas.f_hm_nm, meas.q_rad, meas.p1_pa, meas.p2_pa, x1d, x1d_dot, *self.params)
+        else:
+            v = self.law(self.s, meas.f_hm_nm, meas.q_rad, meas.qdot_rad_s, x1d, x1d_dot, *self.params)
+        self.values = v
+        return v[10]
+
+    def diagnostics(self) -> dict[str, float]:
+        if self.values is None:
+            return nan_diagnostics(DIAGNOSTIC_NAMES)
+        return dict(zip(DIAGNOSTIC_NAMES, self.values))
+
+    def state(self) -> CascadeState | None:
+        if self.s is None:
+            return None
+        x1, th1, th2, x2d, x2d_dot, m, _ = self.s.tolist() if self.native else self.s
+        return CascadeState(ForceLoopState(x1, (th1, th2)), FilterState(x2d, x2d_dot), self.motion_state(m))
 
 
 class TrackingController:
@@ -179,6 +323,8 @@ def make_controller(
     hyd: HydraulicParams,
     *,
     reference: Reference | None = None,
+    fused: bool = True,
+    native: bool | None = None,
     **overrides: Any,
 ) -> CascadeController | TrackingController:
     """Build a paper controller by name.
@@ -189,6 +335,7 @@ def make_controller(
         low: "c1", "c2" or "c3".
         hyd: the plant's geometry and valve, copied into the :class:`NominalModel`.
         reference: t → (x2d, ẋ2d), only with ``high=None``.
+        fused, native: how a :class:`CascadeController` runs (see there); results are the same.
         **overrides: any field of NominalModel, ForceLoop, ReferenceFilter or the motion loop
             by name; ``sample_time_s`` goes to every component.
 
@@ -228,7 +375,7 @@ def make_controller(
         built[name] = cls(**kwargs, **fixed)
     if high is None:
         return TrackingController(reference, built["motion"])
-    return CascadeController(built["force"], built["filter"], built["motion"])
+    return CascadeController(built["force"], built["filter"], built["motion"], fused=fused, native=native)
 
 
 def _init_fields(cls: type) -> tuple[str, ...]:

@@ -102,8 +102,8 @@ class ForceLoop:
     delta1_nm: float | None = None  #: δ1 ≥ sup|Δ1| [N·m]; required by "smooth"
     x1d: Callable[[float], tuple[float, float]] = zero_x1d  #: t → (x1d [N·m·s], ẋ1d [N·m])
     theta2_from_first_sample: bool = True  #: θ̂2(0) = θ̂1·q0 + f0, else the nominal Δ̂1n
-    _lo: tuple[float, float] = field(init=False, repr=False, compare=False)  #: (θ1min, θ2min)
-    _hi: tuple[float, float] = field(init=False, repr=False, compare=False)  #: (θ1max, θ2max)
+    #: The configuration as floats for :func:`force_loop_law` (the FL_* indices).
+    law_params: tuple[float, ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         positive, nonneg = Range(0.0, math.inf, lo_open=True), Range(0.0, math.inf)
@@ -133,9 +133,13 @@ class ForceLoop:
             raise ParameterError(f"ForceLoop.robust1 = {self.robust1!r}; valid: {ROBUST_OPTIONS}")
         if self.robust1 == "smooth":
             check_smooth_terms(self, "eps1_n2m2s", "delta1_nm")
-        # Python floats: the step runs every sample, and numpy scalars are slow there.
-        object.__setattr__(self, "_lo", (float(lo[0]), float(lo[1])))
-        object.__setattr__(self, "_hi", (float(hi[0]), float(hi[1])))
+        smooth = self.robust1 == "smooth"
+        object.__setattr__(self, "law_params", tuple(map(float, (
+            self.sample_time_s, self.k1_per_s, self.omega1, self.g1, self.gamma_theta1_per_rad2_s2,
+            self.gamma_theta2_per_s2, self.theta1_min_nm_rad, self.theta1_max_nm_rad, self.theta2_min_nm,
+            self.theta2_max_nm, self.alpha1_min_rad, self.alpha1_max_rad, 1.0 if smooth else 0.0,
+            self.delta1_nm if smooth else math.nan, self.eps1_n2m2s if smooth else math.nan,
+        ))))  # fmt: skip
 
     def initial_state(self, q0_rad: float, f0_nm: float) -> ForceLoopState:
         """x1 = 0, θ̂1 = K̂ and θ̂2 from the first sample (q0, f0) or the nominal model."""
@@ -153,38 +157,50 @@ class ForceLoop:
         saturates, when z1 no longer measures the parameter error).  α1 is clamped to
         [alpha1_min_rad, alpha1_max_rad]: a reference outside the joint range cannot be met.
         """
-        ts = self.sample_time_s
-        x1 = state.x1_nm_s + ts * f_hm_nm
         x1d, x1d_dot = self.x1d(t_s)
-        z1 = x1 - x1d
         th1, th2 = state.theta_hat
-        alpha1a = -(x1d_dot - th2) / th1
-        phi1_a = -alpha1a  # φ1 = [−α1a, 1]
-        g_a, g_b = self.gamma_theta1_per_rad2_s2, self.gamma_theta2_per_s2
-        k1s = self.k1_per_s
-        if self.g1:
-            k1s += self.g1 * ((g_a * phi1_a) ** 2 + g_b**2)
-        if self.robust1 == "smooth":
-            (lo1, lo2), (hi1, hi2) = self._lo, self._hi
-            h1 = math.hypot(hi1 - lo1, hi2 - lo2) * math.hypot(phi1_a, 1.0) + self.delta1_nm
-            k1s += h1 * h1 / (4.0 * self.eps1_n2m2s)
-        alpha1 = alpha1a + k1s * z1 / self.theta1_min_nm_rad
-        alpha1 = min(max(alpha1, self.alpha1_min_rad), self.alpha1_max_rad)
-        if adapt:
-            # τ1 = ω1·φ1·z1
-            lo, hi = self._lo, self._hi
-            tau_a, tau_b = self.omega1 * phi1_a * z1, self.omega1 * z1
-            theta_next = (
-                projected_update(th1, g_a * tau_a, lo[0], hi[0], ts) if g_a else th1,
-                projected_update(th2, g_b * tau_b, lo[1], hi[1], ts) if g_b else th2,
-            )
-        else:
-            theta_next = (th1, th2)
-        return (
-            ForceLoopState(x1, theta_next),
-            ForceLoopOutput(x1, z1, alpha1, th1, th2),
+        x1, z1, alpha1, th1n, th2n = force_loop_law(
+            state.x1_nm_s, th1, th2, f_hm_nm, x1d, x1d_dot, adapt, self.law_params
         )
+        return ForceLoopState(x1, (th1n, th2n)), ForceLoopOutput(x1, z1, alpha1, th1, th2)
 
     def config_dict(self) -> dict[str, Any]:
         return config_dict(self, exclude=("nominal",))
 
+
+
+# Indices of ForceLoop.law_params.
+(FL_TS, FL_K1, FL_OMEGA1, FL_G1, FL_GAMMA_A, FL_GAMMA_B, FL_TH1_MIN, FL_TH1_MAX, FL_TH2_MIN, FL_TH2_MAX,
+ FL_ALPHA1_MIN, FL_ALPHA1_MAX, FL_SMOOTH, FL_DELTA1, FL_EPS1) = range(15)  # fmt: skip
+
+
+def force_loop_law(
+    x1_nm_s: float, th1: float, th2: float, f_hm_nm: float, x1d: float, x1d_dot: float, adapt: bool, p
+) -> tuple[float, float, float, float, float]:
+    """One sample of the force loop on floats: the arithmetic of :meth:`ForceLoop.step`.
+
+    Returns (x1, z1, α1, θ̂1⁺, θ̂2⁺). ``p`` is ``ForceLoop.law_params``. Plain Python on floats
+    so that numba can compile the same function (exo_mj.control.native).
+    """
+    ts = p[FL_TS]
+    x1 = x1_nm_s + ts * f_hm_nm
+    z1 = x1 - x1d
+    alpha1a = -(x1d_dot - th2) / th1
+    phi1_a = -alpha1a  # φ1 = [−α1a, 1]
+    g_a, g_b = p[FL_GAMMA_A], p[FL_GAMMA_B]
+    k1s = p[FL_K1]
+    if p[FL_G1] != 0.0:
+        k1s += p[FL_G1] * ((g_a * phi1_a) ** 2 + g_b**2)
+    if p[FL_SMOOTH] != 0.0:
+        theta_m = math.hypot(p[FL_TH1_MAX] - p[FL_TH1_MIN], p[FL_TH2_MAX] - p[FL_TH2_MIN])
+        h1 = theta_m * math.hypot(phi1_a, 1.0) + p[FL_DELTA1]
+        k1s += h1 * h1 / (4.0 * p[FL_EPS1])
+    alpha1 = alpha1a + k1s * z1 / p[FL_TH1_MIN]
+    alpha1 = min(max(alpha1, p[FL_ALPHA1_MIN]), p[FL_ALPHA1_MAX])
+    th1n, th2n = th1, th2
+    if adapt:  # τ1 = ω1·φ1·z1, β̂⁺ = clip(β̂ + ts·Proj(Γ1τ1))
+        if g_a != 0.0:
+            th1n = projected_update(th1, g_a * (p[FL_OMEGA1] * phi1_a * z1), p[FL_TH1_MIN], p[FL_TH1_MAX], ts)
+        if g_b != 0.0:
+            th2n = projected_update(th2, g_b * (p[FL_OMEGA1] * z1), p[FL_TH2_MIN], p[FL_TH2_MAX], ts)
+    return x1, z1, alpha1, th1n, th2n

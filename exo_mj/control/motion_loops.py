@@ -19,7 +19,7 @@ from typing import Any, NamedTuple, Protocol
 
 from exo_mj.control.base import check_smooth_terms, config_dict
 from exo_mj.control.force_loop import ROBUST_OPTIONS
-from exo_mj.control.nominal import NominalModel
+from exo_mj.control.nominal import N_LIMIT, N_PS, NominalModel, sigma_phi2, valve_gain
 from exo_mj.control.projection import projected_update
 from exo_mj.measurement import Measurement
 from exo_mj.params import ParameterError, Range, _check
@@ -51,10 +51,6 @@ class MotionLoop(Protocol):
     def config_dict(self) -> dict[str, Any]: ...
 
 
-def _saturate(u_raw: float, limit: float) -> float:
-    return min(max(u_raw, -limit), limit)
-
-
 class PIDState(NamedTuple):
     z2_integral_rad_s: float  #: ∫z2 dt [rad·s]; stays 0 when ki = 0
 
@@ -77,6 +73,8 @@ class PIDFeedforwardLoop:
     vf_s_per_rad: float = 0.6  #: VF [s/rad]; paper
     ki_per_rad_s: float = 0.0  #: ki [1/(rad·s)]; paper's C1 is a P + feedforward law
     kd_s_per_rad: float = 0.0  #: kd [s/rad]; off: the encoder is coarse (paper)
+    #: (ts, kp, VF, ki, kd, valve_limit) as floats for :func:`pid_law`.
+    law_params: tuple[float, ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         _check(
@@ -89,6 +87,10 @@ class PIDFeedforwardLoop:
                 "kd_s_per_rad": _NONNEG,
             },
         )
+        object.__setattr__(self, "law_params", tuple(map(float, (
+            self.sample_time_s, self.kp_per_rad, self.vf_s_per_rad, self.ki_per_rad_s, self.kd_s_per_rad,
+            self.nominal.valve_limit,
+        ))))  # fmt: skip
 
     def initial_state(self) -> PIDState:
         return PIDState(0.0)
@@ -96,18 +98,10 @@ class PIDFeedforwardLoop:
     def step(
         self, state: PIDState, meas: Measurement, x2d_rad: float, x2d_dot_rad_s: float
     ) -> tuple[PIDState, MotionOutput]:
-        z2 = meas.q_rad - x2d_rad
-        u_raw = (
-            self.kp_per_rad * z2
-            - self.vf_s_per_rad * x2d_dot_rad_s
-            + self.ki_per_rad_s * state.z2_integral_rad_s
-            + self.kd_s_per_rad * (meas.qdot_rad_s - x2d_dot_rad_s)
+        z2, u_raw, u, integral = pid_law(
+            meas.q_rad, meas.qdot_rad_s, x2d_rad, x2d_dot_rad_s, state.z2_integral_rad_s, self.law_params
         )
-        limit = self.nominal.valve_limit
-        winding_up = abs(u_raw) > limit and z2 * u_raw > 0.0
-        if self.ki_per_rad_s > 0.0 and not winding_up:
-            state = PIDState(state.z2_integral_rad_s + self.sample_time_s * z2)
-        return state, MotionOutput(z2, math.nan, u_raw, _saturate(u_raw, limit))
+        return PIDState(integral), MotionOutput(z2, math.nan, u_raw, u)
 
     def config_dict(self) -> dict[str, Any]:
         return config_dict(self, exclude=("nominal",))
@@ -161,6 +155,8 @@ class ARCMotionLoop:
     delta2_rad_s: float | None = None  #: δ2 ≥ sup|Δ̃e2| [rad/s]; required by "smooth"
     gamma2_per_s6: float = field(init=False)  #: Γ2 [1/s⁶], derived
     theta_e_max_rad_s3: float = field(init=False)  #: θe_max [rad/s³], derived
+    #: The configuration as floats for :func:`arc_law` (the AR_* indices).
+    law_params: tuple[float, ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         _check(
@@ -184,6 +180,12 @@ class ARCMotionLoop:
         phi2_0 = self.nominal.phi2_s2(0.0)
         object.__setattr__(self, "gamma2_per_s6", self.gamma2_per_s2 / phi2_0**2)
         object.__setattr__(self, "theta_e_max_rad_s3", self.theta_e_velocity_bound_rad_s / phi2_0)
+        smooth = self.robust2 == "smooth"
+        object.__setattr__(self, "law_params", tuple(map(float, (
+            self.sample_time_s, self.k2_per_s, self.omega2, self.g2, self.gamma2_per_s6, self.theta_e_max_rad_s3,
+            self.min_dp_fraction, 1.0 if smooth else 0.0, self.delta2_rad_s if smooth else math.nan,
+            self.eps2_rad2_per_s if smooth else math.nan,
+        ))))  # fmt: skip
 
     def initial_state(self) -> ARCState:
         """θ̂e(0) = 0 (paper)."""
@@ -192,26 +194,11 @@ class ARCMotionLoop:
     def step(
         self, state: ARCState, meas: Measurement, x2d_rad: float, x2d_dot_rad_s: float
     ) -> tuple[ARCState, MotionOutput]:
-        m = self.nominal
-        x2 = meas.q_rad
-        z2 = x2 - x2d_rad
-        sigma, phi2 = m.sigma_phi2(x2)
-        th_e, th_max = state.theta_hat_e, self.theta_e_max_rad_s3
-        k2s = self.k2_per_s
-        if self.g2:
-            k2s += self.g2 * (self.gamma2_per_s6 * phi2) ** 2
-        if self.robust2 == "smooth":
-            h2 = abs(phi2) * 2.0 * th_max + self.delta2_rad_s
-            k2s += h2 * h2 / (4.0 * self.eps2_rad2_per_s)
-        alpha2 = (x2d_dot_rad_s - phi2 * th_e - k2s * z2) / sigma
-        gain = m.valve_gain_m2_s(
-            x2, meas.p1_pa, meas.p2_pa, alpha2 >= 0.0, self.min_dp_fraction * m.supply_pressure_pa
+        th_e = state.theta_hat_e
+        z2, u_raw, u, th_next = arc_law(
+            meas.q_rad, x2d_rad, x2d_dot_rad_s, meas.p1_pa, meas.p2_pa, th_e, self.law_params, self.nominal.vector
         )
-        u_raw = alpha2 / gain
-        if self.gamma2_per_s6 and abs(u_raw) <= m.valve_limit:
-            rate = self.gamma2_per_s6 * self.omega2 * phi2 * z2
-            state = ARCState(projected_update(th_e, rate, -th_max, th_max, self.sample_time_s))
-        return state, MotionOutput(z2, th_e, u_raw, _saturate(u_raw, m.valve_limit))
+        return ARCState(th_next), MotionOutput(z2, th_e, u_raw, u)
 
     def config_dict(self) -> dict[str, Any]:
         return {
@@ -219,3 +206,51 @@ class ARCMotionLoop:
             "gamma2_per_s6": self.gamma2_per_s6,
             "theta_e_max_rad_s3": self.theta_e_max_rad_s3,
         }
+
+
+# -- the laws on floats (the single source; numba compiles the same functions) ---------------
+
+
+def pid_law(
+    x2_rad: float, qdot_rad_s: float, x2d_rad: float, x2d_dot_rad_s: float, integral_rad_s: float, p
+) -> tuple[float, float, float, float]:
+    """One sample of C1 (see :class:`PIDFeedforwardLoop`): (z2, u_raw, u, ∫z2⁺)."""
+    ts, kp, vf, ki, kd, limit = p[0], p[1], p[2], p[3], p[4], p[5]
+    z2 = x2_rad - x2d_rad
+    u_raw = kp * z2 - vf * x2d_dot_rad_s + ki * integral_rad_s + kd * (qdot_rad_s - x2d_dot_rad_s)
+    winding_up = abs(u_raw) > limit and z2 * u_raw > 0.0
+    if ki > 0.0 and not winding_up:
+        integral_rad_s = integral_rad_s + ts * z2
+    return z2, u_raw, min(max(u_raw, -limit), limit), integral_rad_s
+
+
+# Indices of ARCMotionLoop.law_params.
+AR_TS, AR_K2, AR_OMEGA2, AR_G2, AR_GAMMA2, AR_TH_MAX, AR_MIN_DP, AR_SMOOTH, AR_DELTA2, AR_EPS2 = range(10)
+
+
+def arc_law(
+    x2_rad: float, x2d_rad: float, x2d_dot_rad_s: float, p1_pa: float, p2_pa: float, theta_hat_e: float, p, n
+) -> tuple[float, float, float, float]:
+    """One sample of C2/C3 (see :class:`ARCMotionLoop`): (z2, u_raw, u, θ̂e⁺).
+
+    ``p`` is ``ARCMotionLoop.law_params``, ``n`` is ``NominalModel.vector``.
+    """
+    z2 = x2_rad - x2d_rad
+    sigma, phi2 = sigma_phi2(x2_rad, n)
+    th_max = p[AR_TH_MAX]
+    gamma2 = p[AR_GAMMA2]
+    k2s = p[AR_K2]
+    if p[AR_G2] != 0.0:
+        k2s += p[AR_G2] * (gamma2 * phi2) ** 2
+    if p[AR_SMOOTH] != 0.0:
+        h2 = abs(phi2) * 2.0 * th_max + p[AR_DELTA2]
+        k2s += h2 * h2 / (4.0 * p[AR_EPS2])
+    alpha2 = (x2d_dot_rad_s - phi2 * theta_hat_e - k2s * z2) / sigma
+    gain = valve_gain(x2_rad, p1_pa, p2_pa, alpha2 >= 0.0, p[AR_MIN_DP] * n[N_PS], n)
+    u_raw = alpha2 / gain
+    limit = n[N_LIMIT]
+    th_next = theta_hat_e
+    if gamma2 != 0.0 and abs(u_raw) <= limit:  # frozen while saturated (anti-windup)
+        rate = gamma2 * p[AR_OMEGA2] * phi2 * z2
+        th_next = projected_update(theta_hat_e, rate, -th_max, th_max, p[AR_TS])
+    return z2, u_raw, min(max(u_raw, -limit), limit), th_next

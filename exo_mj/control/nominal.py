@@ -19,7 +19,7 @@ into Eq. 3; θ9 enters θe as −θ3·h·θ9).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 from exo_mj.params import HYD_RANGES, HydraulicParams, ParameterError, Range, _check
@@ -76,14 +76,17 @@ class NominalModel:
     damping_1_s: float = 1.5  #: θ̂5 = B/J [1/s]; paper: 1.5 (not used by the reduced-order laws)
     coulomb_1_s2: float = 0.164  #: θ̂6 = A/J [1/s²]; paper: 0.164 (not used by the reduced-order laws)
     bulk_modulus_pa: float = 8.7e7  #: θ̂8 = β̂e [Pa]; paper: 8.7e7 (plant: 7e8)
+    #: The fields of VECTOR_FIELDS as floats, for the functions at the end of this module.
+    vector: tuple[float, ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         _check(self, {**{k: HYD_RANGES[k] for k in GEOMETRY_FIELDS}, **_THETA_RANGES})
+        object.__setattr__(self, "vector", tuple(float(getattr(self, k)) for k in VECTOR_FIELDS))
 
     @classmethod
     def from_hydraulics(cls, hyd: HydraulicParams, **overrides: Any) -> NominalModel:
         """Geometry from ``hyd`` (see GEOMETRY_FIELDS), θ̂(0) from the paper, then ``overrides``."""
-        valid = {f.name for f in fields(cls)}
+        valid = {f.name for f in fields(cls) if f.init}
         unknown = sorted(set(overrides) - valid)
         if unknown:
             raise ParameterError(
@@ -93,21 +96,15 @@ class NominalModel:
 
     def chamber_volumes_m3(self, x2_rad: float) -> tuple[float, float]:
         """V1 = Vh1 − A1·h·x2, V2 = Vh2 + A2·h·x2 (Eq. 1 with the NOTES §1 erratum)."""
-        s = self.moment_arm_m * x2_rad
-        return self.volume_1_m3 - self.area_1_m2 * s, self.volume_2_m3 + self.area_2_m2 * s
+        return chamber_volumes(x2_rad, self.vector)
 
     def omega_n_sq_1_s2(self, x2_rad: float) -> float:
         """D(x2) = θ3·h·θ8·(A1²/V1·h + A2²/V2·h) + θ4·cos x2 [1/s²], the ω_n² of Eq. 4."""
-        v1, v2 = self.chamber_volumes_m3(x2_rad)
-        h = self.moment_arm_m
-        return self.inv_inertia_1_kg_m2 * h * h * self.bulk_modulus_pa * (
-            self.area_1_m2**2 / v1 + self.area_2_m2**2 / v2
-        ) + self.gravity_1_s2 * math.cos(x2_rad)
+        return omega_n_sq(x2_rad, self.vector)
 
     def sigma_phi2(self, x2_rad: float) -> tuple[float, float]:
         """(σ(x2) [1/m²], φ2(x2) [s²]) of Eq. 6, sharing one evaluation of D(x2)."""
-        d = self.omega_n_sq_1_s2(x2_rad)
-        return -self.inv_inertia_1_kg_m2 * self.moment_arm_m * self.bulk_modulus_pa / d, 1.0 / d
+        return sigma_phi2(x2_rad, self.vector)
 
     def sigma_1_m2(self, x2_rad: float) -> float:
         """σ(x2) = −θ3·h·θ8 / D(x2) [1/m²] (Eq. 6): velocity per unit load flow Q_L."""
@@ -127,9 +124,49 @@ class NominalModel:
         ``min_dp_pa`` so that a noisy or intensified pressure reading near (or beyond) the
         orifice's zero cannot make the gain vanish.
         """
-        ps, pr = self.supply_pressure_pa, self.return_pressure_pa
-        dp1, dp2 = (ps - p1_pa, p2_pa - pr) if opening_positive else (p1_pa - pr, ps - p2_pa)
-        v1, v2 = self.chamber_volumes_m3(x2_rad)
-        return self.area_1_m2 / v1 * self.flow_gain_1 * math.sqrt(
-            max(dp1, min_dp_pa)
-        ) + self.area_2_m2 / v2 * self.flow_gain_2 * math.sqrt(max(dp2, min_dp_pa))
+        return valve_gain(x2_rad, p1_pa, p2_pa, opening_positive, min_dp_pa, self.vector)
+
+
+# -- the model on floats ------------------------------------------------------------------------
+# The methods above and the control laws (exo_mj.control.laws, compiled by numba when it is
+# installed) use these functions on NominalModel.vector: one source for each formula.
+
+#: Fields of NominalModel.vector, in order (the N_* indices).
+VECTOR_FIELDS: tuple[str, ...] = (
+    "moment_arm_m", "area_1_m2", "area_2_m2", "volume_1_m3", "volume_2_m3", "flow_gain_1",
+    "flow_gain_2", "supply_pressure_pa", "return_pressure_pa", "valve_limit",
+    "inv_inertia_1_kg_m2", "gravity_1_s2", "bulk_modulus_pa",
+)  # fmt: skip
+N_H, N_A1, N_A2, N_VH1, N_VH2, N_KQ1, N_KQ2, N_PS, N_PR, N_LIMIT, N_INV_J, N_GRAV, N_BETA = range(13)
+
+
+def chamber_volumes(x2_rad: float, n) -> tuple[float, float]:
+    """V1, V2 [m³] at x2 (see NominalModel.chamber_volumes_m3); ``n`` = NominalModel.vector."""
+    s = n[N_H] * x2_rad
+    return n[N_VH1] - n[N_A1] * s, n[N_VH2] + n[N_A2] * s
+
+
+def omega_n_sq(x2_rad: float, n) -> float:
+    """D(x2) [1/s²] (see NominalModel.omega_n_sq_1_s2)."""
+    v1, v2 = chamber_volumes(x2_rad, n)
+    h = n[N_H]
+    return n[N_INV_J] * h * h * n[N_BETA] * (n[N_A1] ** 2 / v1 + n[N_A2] ** 2 / v2) + n[N_GRAV] * math.cos(x2_rad)
+
+
+def sigma_phi2(x2_rad: float, n) -> tuple[float, float]:
+    """(σ [1/m²], φ2 [s²]) at x2 (see NominalModel.sigma_phi2)."""
+    d = omega_n_sq(x2_rad, n)
+    return -n[N_INV_J] * n[N_H] * n[N_BETA] / d, 1.0 / d
+
+
+def valve_gain(x2_rad: float, p1_pa: float, p2_pa: float, opening_positive: bool, min_dp_pa: float, n) -> float:
+    """Q_L per unit u [m²/s] (see NominalModel.valve_gain_m2_s)."""
+    ps, pr = n[N_PS], n[N_PR]
+    if opening_positive:
+        dp1, dp2 = ps - p1_pa, p2_pa - pr
+    else:
+        dp1, dp2 = p1_pa - pr, ps - p2_pa
+    v1, v2 = chamber_volumes(x2_rad, n)
+    return n[N_A1] / v1 * n[N_KQ1] * math.sqrt(max(dp1, min_dp_pa)) + n[N_A2] / v2 * n[N_KQ2] * math.sqrt(
+        max(dp2, min_dp_pa)
+    )

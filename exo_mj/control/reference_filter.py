@@ -54,8 +54,8 @@ class ReferenceFilter:
     sample_time_s: float = 0.01  #: ts [s]
     omega_f_rad_s: float = 40.0  #: ωf [rad/s]; tunable
     zeta_f: float = 1.0  #: ζ [-]; tunable
-    _phi: tuple[float, float, float, float] = field(init=False, repr=False, compare=False)
-    _gamma: tuple[float, float] = field(init=False, repr=False, compare=False)
+    #: (φ00, φ01, φ10, φ11, γ0, γ1): Φ and Γ at ts, for :func:`filter_law`.
+    law_params: tuple[float, ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         _check(
@@ -67,8 +67,7 @@ class ReferenceFilter:
             },
         )
         phi, gamma = _discretise(self.omega_f_rad_s, self.zeta_f, self.sample_time_s)
-        object.__setattr__(self, "_phi", phi)
-        object.__setattr__(self, "_gamma", gamma)
+        object.__setattr__(self, "law_params", phi + gamma)
 
     def initial_state(self, q_rad: float) -> FilterState:
         """At rest at the measured angle, so the first command does not jump."""
@@ -76,11 +75,16 @@ class ReferenceFilter:
 
     def step(self, state: FilterState, alpha1_rad: float) -> FilterState:
         """s_k = Φ s_(k−1) + Γ α1_k."""
-        p00, p01, p10, p11 = self._phi
-        g0, g1 = self._gamma
-        x, v = state.x2d_rad, state.x2d_dot_rad_s
-        return FilterState(p00 * x + p01 * v + g0 * alpha1_rad, p10 * x + p11 * v + g1 * alpha1_rad)
+        return FilterState(*filter_law(state.x2d_rad, state.x2d_dot_rad_s, alpha1_rad, self.law_params))
 
     def config_dict(self) -> dict[str, Any]:
         return config_dict(self)
 
+
+
+def filter_law(x2d_rad: float, x2d_dot_rad_s: float, alpha1_rad: float, p) -> tuple[float, float]:
+    """s_k = Φ s_(k−1) + Γ α1_k on floats; ``p`` is ``ReferenceFilter.law_params``."""
+    return (
+        p[0] * x2d_rad + p[1] * x2d_dot_rad_s + p[4] * alpha1_rad,
+        p[2] * x2d_rad + p[3] * x2d_dot_rad_s + p[5] * alpha1_rad,
+    )

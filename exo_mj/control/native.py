@@ -1,0 +1,85 @@
+"""The fused cascade updates of :mod:`exo_mj.control.cascade`, compiled by numba.
+
+Nothing here restates a control law.  numba compiles the *same* functions that the Python
+path calls (the ``*_law`` functions of the control modules, the nominal-model functions and
+the projection), so the native and the Python path give bit-identical commands
+(tests/test_control_native.py).  One call per sample replaces the Python call layers of the
+generic cascade, which cost about as much as the plant's hydraulics over the 40 physics
+steps of a 10 ms sample.
+
+Caching works as in :mod:`exo_mj.fastpath`: compiled with ``cache=True``; the wrappers close
+over a hash of the source files of the laws, which numba puts into the cache key, so an
+edit of any law recompiles them.  Needs numba (``pip install 'exo-mj[fast]'``).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numba
+from numba.extending import register_jitable
+
+from exo_mj.control import cascade, force_loop, motion_loops, nominal, projection, reference_filter
+from exo_mj.fastpath import _cached
+
+#: Compiled code calls these through their plain Python names, as the Python path does.
+LAWS = (
+    projection.proj_scalar,
+    projection.projected_update,
+    nominal.chamber_volumes,
+    nominal.omega_n_sq,
+    nominal.sigma_phi2,
+    nominal.valve_gain,
+    force_loop.force_loop_law,
+    reference_filter.filter_law,
+    motion_loops.pid_law,
+    motion_loops.arc_law,
+    cascade.cascade_arc_law,
+    cascade.cascade_pid_law,
+)
+for _law in LAWS:
+    register_jitable(_law)
+del _law
+
+_MODULES = (projection, nominal, force_loop, reference_filter, motion_loops, cascade)
+#: Hash of the laws' source files, closed over by the compiled wrappers (their cache key).
+SOURCE_DIGEST = int.from_bytes(
+    hashlib.sha256(b"".join(Path(m.__file__).read_bytes() for m in _MODULES)).digest()[:7], "little"
+)
+
+_arc_law = cascade.cascade_arc_law
+_pid_law = cascade.cascade_pid_law
+
+
+def _make(source_digest: int):
+    def cascade_arc(s, f_hm_nm, q_rad, p1_pa, p2_pa, x1d, x1d_dot, pf, pr, pm, n):
+        if source_digest < 0:  # never true; ties the compiled code to the laws' source
+            s[6] = 1.0
+        return _arc_law(s, f_hm_nm, q_rad, p1_pa, p2_pa, x1d, x1d_dot, pf, pr, pm, n)
+
+    def cascade_pid(s, f_hm_nm, q_rad, qdot_rad_s, x1d, x1d_dot, pf, pr, pm):
+        if source_digest < 0:
+            s[6] = 1.0
+        return _pid_law(s, f_hm_nm, q_rad, qdot_rad_s, x1d, x1d_dot, pf, pr, pm)
+
+    def jit(cache):
+        return numba.njit(cache=cache)
+
+    return _cached(jit, cascade_arc), _cached(jit, cascade_pid)
+
+
+#: The compiled fused updates (compiled, or loaded from numba's cache, on first call).
+cascade_arc, cascade_pid = _make(SOURCE_DIGEST)
+
+
+def warm_up() -> None:
+    """Compile or load both fused updates (the start-up cost, paid once per process)."""
+    import numpy as np
+
+    s = np.array([0.0, 45.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # x1, θ̂1 = 45 N·m/rad, …
+    pf = np.array([0.01, 20.0, 1.0, 0.0, 0.0, 60.0, 35.0, 90.0, -100.0, 100.0, -1.0, 1.0, 0.0, 0.0, 0.0])
+    pr = np.array([1.0, 0.0, 0.0, 1.0, 0.0, 0.0])
+    n = np.ones(13)
+    cascade_arc(s, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, pf, pr, np.array([0.01, 30.0, 1.0, 0.0, 1.0, 1.0, 0.02, 0.0, 0.0, 0.0]), n)
+    cascade_pid(s, 0.0, 0.0, 0.0, 0.0, 0.0, pf, pr, np.array([0.01, 30.0, 0.6, 0.0, 0.0, 1.0]))
