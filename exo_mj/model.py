@@ -228,6 +228,37 @@ def load_model(
     return validate(model, p, sha, edits)
 
 
+def load_model_shared(
+    path: str | Path | None = None,
+    *,
+    payload_kg: float | None = None,
+    interface_stiffness_nm_rad: float | None = None,
+    hyd_overrides: dict[str, float] | None = None,
+) -> KneeExoModel:
+    """:func:`load_model`, memoised on the file's sha256 and the edits (the last 16 kept).
+
+    For sweep workers, which load the same few models for run after run (parse + compile +
+    validate ≈ 4 ms, plus 0.8 ms for the MjData the model carries). The model is *shared*
+    between callers: read it, never modify it.  An edited file has a new hash, so it is
+    loaded afresh.
+    """
+    p = Path(path) if path is not None else DEFAULT_MODEL_PATH
+    try:
+        sha = hashlib.sha256(p.read_bytes()).hexdigest()
+    except OSError:
+        return load_model(path)  # let load_model raise its clear error
+    hyd = tuple(sorted((hyd_overrides or {}).items()))
+    return _load_shared(str(p.resolve()), sha, payload_kg, interface_stiffness_nm_rad, hyd)
+
+
+@functools.lru_cache(maxsize=16)
+def _load_shared(path: str, sha: str, payload_kg, stiffness, hyd: tuple) -> KneeExoModel:
+    km = load_model(path, payload_kg=payload_kg, interface_stiffness_nm_rad=stiffness, hyd_overrides=dict(hyd))
+    if km.sha256 != sha:  # the file changed between hashing and loading: do not cache it under `sha`
+        raise ModelError(f"model file {path} changed while it was being loaded; try again")
+    return km
+
+
 def validate(model: mujoco.MjModel, path: Path, sha: str, edits: dict[str, Any]) -> KneeExoModel:
     """Check that a compiled model has everything the simulator needs; build the records."""
     obj = mujoco.mjtObj

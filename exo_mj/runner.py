@@ -24,7 +24,7 @@ from .control import make_controller
 from .experiments import ExperimentConfig, human_motion, SET1_REFERENCE
 from .human import Hold
 from .metrics import run_metrics
-from .model import BODY_NAMES, KneeExoModel, load_model
+from .model import BODY_NAMES, KneeExoModel, load_model, load_model_shared
 from .params import HydraulicParams, ParameterError, SensorParams
 from .sim import SimResult, simulate
 
@@ -162,16 +162,18 @@ def build_experiment(
     hyd_overrides: dict[str, float] | None = None,
     gains: dict[str, Any] | None = None,
     nominal_hyd: HydraulicParams | None = None,
+    shared_model: bool = False,
 ) -> tuple[KneeExoModel, Any, Any]:
     """Plant, controller and human intent of one experiment configuration.
 
     Set1 detaches the human (interface stiffness 0) and tracks the paper's point-to-point
     reference; Set2–Set4 run the cascade against the seeded human motion of ``cfg.seed``.
     ``nominal_hyd``: the geometry/valve the controller believes (default: the plant's own);
-    ``gains``: controller overrides by field name (see exo_mj.control.make_controller).
+    ``gains``: controller overrides by field name (see exo_mj.control.make_controller);
+    ``shared_model``: take the plant from :func:`exo_mj.model.load_model_shared` (sweeps).
     """
     set1 = cfg.experiment == "set1"
-    km = load_model(
+    km = (load_model_shared if shared_model else load_model)(
         model_path, payload_kg=cfg.payload_kg, hyd_overrides=hyd_overrides,
         interface_stiffness_nm_rad=0.0 if set1 else interface_stiffness_nm_rad,
     )  # fmt: skip

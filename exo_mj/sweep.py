@@ -444,7 +444,7 @@ def simulate_run(params: Mapping[str, Any], model_path: str | Path | None = None
     Returns (km, controller, ExperimentConfig, SimResult).  Raises what configure,
     load_model and make_controller raise for invalid values.
     """
-    from .model import load_model
+    from .model import load_model_shared
     from .params import SensorParams
     from .runner import build_experiment
     from .sim import simulate
@@ -460,14 +460,14 @@ def simulate_run(params: Mapping[str, Any], model_path: str | Path | None = None
     scale = p.pop("valve_gain_scale", None)
     hyd = {n: p.pop(n) for n in list(p) if n in HYD_NUMERIC_FIELDS}
     cfg = configure(exp, high=high, low=low, payload_kg=payload, duration_s=duration, seed=human_seed)
-    base = load_model(model_path)
+    base = load_model_shared(model_path)
     if scale is not None:
         hyd["hyd_flow_gain_1"] = base.hyd.flow_gain_1 * scale
         hyd["hyd_flow_gain_2"] = base.hyd.flow_gain_2 * scale
     sensors = SensorParams()
     km, controller, human = build_experiment(
         cfg, model_path=model_path, sensors=sensors, interface_stiffness_nm_rad=stiffness, hyd_overrides=hyd,
-        gains=p, nominal_hyd=base.hyd if nominal == "baseline" else None,
+        gains=p, nominal_hyd=base.hyd if nominal == "baseline" else None, shared_model=True,
     )  # fmt: skip
     res = simulate(km, controller, human, duration_s=cfg.duration_s, sensors=sensors, seed=noise_seed,
                    record_poses=record_poses)  # fmt: skip

@@ -227,3 +227,20 @@ def test_load_sweep_example_file():
     assert len(runs) == 24 and {r["low"] for r in runs} == {"c1", "c2", "c3"}
     with pytest.raises(ParameterError, match="valve_gain_scale or hyd_flow_gain"):
         parse_sweep({"sweep": {"experiment": "set3"}, "fixed": {"valve_gain_scale": 1.0, "hyd_flow_gain_1": 1e-8}})
+
+
+def test_shared_model_is_reused_until_the_file_changes(tmp_path):
+    """Sweep workers take plants from load_model_shared: the same object for the same file
+    and edits, a new one for other edits or an edited file, and each equal to load_model's."""
+    from exo_mj.model import DEFAULT_MODEL_PATH, load_model_shared
+
+    path = tmp_path / "knee.xml"
+    path.write_text(DEFAULT_MODEL_PATH.read_text())
+    a = load_model_shared(path, payload_kg=1.0)
+    assert load_model_shared(path, payload_kg=1.0) is a
+    b = load_model_shared(path, payload_kg=2.0)
+    assert b is not a and b.mech.payload_kg == 2.0
+    assert a.mech == load_model(path, payload_kg=1.0).mech
+    path.write_text(path.read_text().replace('stiffness="40"', 'stiffness="41"'))
+    c = load_model_shared(path, payload_kg=1.0)
+    assert c is not a and c.sha256 != a.sha256 and c.mech.interface_stiffness_nm_rad == 41.0
