@@ -7,6 +7,8 @@
 * closed loop: the full loop of exo_mj.sim (FARC+C3 at 100 Hz, sensors, recording) with the
   native plugin and the native fused controller if numba is installed
   (``closed_loop_py_us_per_step``: the readable path, Python plugin and generic controller);
+* the same closed loop with the generic (Python) composition of the cascade instead of the
+  fused native one (``closed_loop_generic_controller_vs_raw``);
 * recording overhead: the closed loop recording poses for the 3D view against not recording
   them (the per-tick trajectory is the loop's output and is always recorded);
 * start-up: a fresh interpreter importing what a run needs, plus loading the native plugin
@@ -155,12 +157,14 @@ def run_bench(
     cfg = configure("set3", duration_s=seconds)
     human = human_motion(cfg.seed, seconds)
 
-    def closed(fast: bool, record_poses: bool):
+    def closed(fast: bool, record_poses: bool, fused: bool = True):
         def run():
-            # fast: native plugin and the fused native controller; else the readable Python path.
-            ctrl = make_controller("farc", "c3", km.hyd, native=fast) if fast else make_controller(
-                "farc", "c3", km.hyd, fused=False
-            )
+            # fast: native plugin (and, if fused, the fused native controller); else the
+            # readable Python path: Python plugin, generic Python controller.
+            if fast:
+                ctrl = make_controller("farc", "c3", km.hyd, fused=fused, native=True if fused else None)
+            else:
+                ctrl = make_controller("farc", "c3", km.hyd, fused=False)
             with _plugin_kind(fast):
                 simulate(km, ctrl, human, duration_s=seconds, record_poses=record_poses)
 
@@ -169,11 +173,12 @@ def run_bench(
     # The variants compared with raw run right after it (the slow Python ones last).
     variants: dict[str, Callable[[], None]] = {"raw": raw}
     if fast:
-        variants |= {"fast_plant": plant(True), "closed": closed(True, True), "closed_nopose": closed(True, False)}
+        variants |= {"fast_plant": plant(True), "closed": closed(True, True), "closed_nopose": closed(True, False),
+                     "closed_generic": closed(True, True, fused=False)}  # fmt: skip
         variants |= {"plant": plant(False), "closed_python": closed(False, True)}
     else:
         variants |= {"closed": closed(False, True), "closed_nopose": closed(False, False), "plant": plant(False)}
-        variants["closed_python"] = variants["closed"]
+        variants["closed_python"] = variants["closed_generic"] = variants["closed"]
     # One untimed pass: compile or load the native callbacks, warm caches.
     for fn in variants.values():
         fn()
@@ -204,6 +209,7 @@ def run_bench(
         "closed_loop_vs_raw_q1": q1,
         "closed_loop_vs_raw_q3": q3,
         "closed_loop_vs_plant": ratio("closed", "fast_plant" if fast else "plant"),
+        "closed_loop_generic_controller_vs_raw": ratio("closed_generic", "raw"),
         "repeats": repeats,
         "recording_overhead": ratio("closed", "closed_nopose") - 1.0,
         "pose_recording_overhead": ratio("closed", "closed_nopose") - 1.0,

@@ -106,10 +106,10 @@ def configure(
 HUMAN_MOTIONS = ("smooth_random", "sum_of_sines", "point_to_point")
 
 
-@functools.lru_cache(maxsize=64)
+@functools.lru_cache(maxsize=64, typed=True)  # typed: 1.0 and np.int64(1) are not the seed 1
 def human_motion(seed: int, duration_s: float, kind: str = "smooth_random") -> SmoothRandom | SumOfSines | PointToPoint:
     """The human intent of Set2–Set4 (memoised: the motions are immutable, and a smooth random
-    one costs ≈ 2 ms to build, which a sweep of short runs would pay twice per run).
+    one costs ≈ 1 ms to build, which a sweep of short runs would pay twice per run).
 
     * ``smooth_random`` (default): seeded band-limited motion, 0.15 rad/s rms, 0.4 Hz band,
       around 0.4 rad, peaks ≈ 0.4 rad/s — a person moving the shank by hand;

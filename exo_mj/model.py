@@ -8,11 +8,14 @@ through :class:`mujoco.MjSpec`, exactly as editing the XML by hand would.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 
 import hashlib
 import math
 from dataclasses import dataclass
+import threading
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -86,16 +89,26 @@ class KneeExoModel:
         return float(self.model.opt.timestep)
 
     @functools.cached_property
-    def scratch_data(self) -> mujoco.MjData:
-        """One MjData per model that :func:`exo_mj.sim.simulate` reuses for every run.
+    def _scratch(self) -> tuple[threading.Lock, mujoco.MjData]:
+        return threading.Lock(), mujoco.MjData(self.model)
+
+    @contextlib.contextmanager
+    def borrow_data(self) -> Iterator[mujoco.MjData]:
+        """An MjData for one run: the model's reusable one, or a new one if another run holds it.
 
         Building an MjData costs about 0.8 ms in the Python bindings (measured: as much as 3
         ticks of the closed loop), while ``mj_resetDataKeyframe``, which every run starts with,
-        restores all of it in microseconds; runs on one model are therefore bit-identical
-        whether or not the data is reused (tests/test_closed_loop.py).  Not for concurrent use:
-        MuJoCo's actuator callbacks are process-wide anyway (one plugin at a time).
+        restores all of it in microseconds; runs are therefore bit-identical whether or not the
+        data is reused (tests/test_closed_loop.py).  :func:`exo_mj.sim.simulate` borrows it.
         """
-        return mujoco.MjData(self.model)
+        lock, data = self._scratch
+        if not lock.acquire(blocking=False):
+            yield mujoco.MjData(self.model)
+            return
+        try:
+            yield data
+        finally:
+            lock.release()
 
     def plugin(self, data: mujoco.MjData, fast: bool | None = None) -> HydraulicPlugin:
         """The hydraulic actuator plugin bound to ``data`` (a context manager).
@@ -245,8 +258,9 @@ def load_model_shared(
     p = Path(path) if path is not None else DEFAULT_MODEL_PATH
     try:
         sha = hashlib.sha256(p.read_bytes()).hexdigest()
-    except OSError:
-        return load_model(path)  # let load_model raise its clear error
+    except OSError:  # let load_model raise its clear error
+        return load_model(path, payload_kg=payload_kg, interface_stiffness_nm_rad=interface_stiffness_nm_rad,
+                          hyd_overrides=hyd_overrides)  # fmt: skip
     hyd = tuple(sorted((hyd_overrides or {}).items()))
     return _load_shared(str(p.resolve()), sha, payload_kg, interface_stiffness_nm_rad, hyd)
 

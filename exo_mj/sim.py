@@ -135,105 +135,107 @@ def simulate(
     n_ticks = int(round(duration_s / ts))
     if n_ticks < 1:
         raise ParameterError(f"duration_s = {duration_s} s is shorter than one sample ({ts} s)")
-    m = km.model
-    d = km.scratch_data  # reset completely by initial_state below
-    t_grid = np.arange(n_ticks + 1) * ts
-    qh, _ = human(t_grid)
-    if not np.all(np.isfinite(qh)):
-        raise ParameterError("the human motion produced non-finite angles")
-    q0 = float(qh[0]) if q0_rad is None else float(q0_rad)
-    initial_state(km, d, q0, float(qh[0]))
+    # The model's reusable MjData (reset completely by initial_state), or a new one if
+    # another run holds it.
+    with km.borrow_data() as d:
+        m = km.model
+        t_grid = np.arange(n_ticks + 1) * ts
+        qh, _ = human(t_grid)
+        if not np.all(np.isfinite(qh)):
+            raise ParameterError("the human motion produced non-finite angles")
+        q0 = float(qh[0]) if q0_rad is None else float(q0_rad)
+        initial_state(km, d, q0, float(qh[0]))
 
-    rng = np.random.default_rng(seed)
-    suite = SensorSuite(sensors, rng)
-    suite.reset(q0)
+        rng = np.random.default_rng(seed)
+        suite = SensorSuite(sensors, rng)
+        suite.reset(q0)
 
-    diag_names = tuple(controller.diagnostic_names)
-    columns = CORE_COLUMNS + EXTRA_COLUMNS + MEAS_COLUMNS + tuple(f"ctrl_{n}" for n in diag_names)
-    buf = TrajectoryBuffer(
-        columns,
-        n_ticks,
-        body_names=tuple(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in km.body_ids)
-        if record_poses
-        else (),
-        site_names=tuple(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_SITE, s) for s in km.site_ids)
-        if record_poses
-        else (),
-    )
-    body_ids = _index(km.body_ids) if record_poses else None
-    site_ids = _index(km.site_ids) if record_poses else None
-    hp = km.hyd
-    kq, kd, hq, hd = km.knee_qpos, km.knee_dof, km.human_qpos, km.human_dof
-    a = km.plugin_ids.act_adr
-    cyl = km.plugin_ids.cylinder
-    stiff = km.mech.interface_stiffness_nm_rad
-    pmax = hp.max_pressure_pa
-    qh_vel = np.diff(qh) / ts  # constant human velocity between samples: exact at the samples
-    status, message = "completed", "ok"
-    every = max(1, n_ticks // 100)
-    t_wall = time.perf_counter()
-    k = 0
-    # Bound once; Python floats in the loop (numpy scalar arithmetic is several times slower).
-    qpos, qvel, act, ctrl = d.qpos, d.qvel, d.act, d.ctrl
-    xpos, xquat, site_xpos = d.xpos, d.xquat, d.site_xpos
-    qh_list, qh_vel_list = qh.tolist(), qh_vel.tolist()
-    vlim = hp.valve_limit
-    pending = deque([0.0] * delay_samples)  # commands computed but not yet acting
-    with km.plugin(d):
-        try:
-            for k in range(n_ticks):
-                t = k * ts
-                qhk = qh_list[k]
-                qpos[hq] = qhk
-                qvel[hd] = qh_vel_list[k]
-                q = qpos.item(kq)
-                p1, p2, xv = act[a : a + 3].tolist()
-                f_true = stiff * (qhk - q)
-                meas = suite.measure(t, q, f_true, p1, p2)
-                if k == 0:
-                    controller.reset(meas)
-                u = float(controller.update(meas))
-                if not math.isfinite(u):
-                    raise SimulationDiverged(f"controller returned u = {u} at t = {t:.4f} s")
-                u_sat = vlim if u > vlim else (-vlim if u < -vlim else u)
-                if delay_samples:
-                    pending.append(u_sat)
-                    u_sat = pending.popleft()
-                ctrl[cyl] = u_sat
+        diag_names = tuple(controller.diagnostic_names)
+        columns = CORE_COLUMNS + EXTRA_COLUMNS + MEAS_COLUMNS + tuple(f"ctrl_{n}" for n in diag_names)
+        buf = TrajectoryBuffer(
+            columns,
+            n_ticks,
+            body_names=tuple(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_BODY, b) for b in km.body_ids)
+            if record_poses
+            else (),
+            site_names=tuple(mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_SITE, s) for s in km.site_ids)
+            if record_poses
+            else (),
+        )
+        body_ids = _index(km.body_ids) if record_poses else None
+        site_ids = _index(km.site_ids) if record_poses else None
+        hp = km.hyd
+        kq, kd, hq, hd = km.knee_qpos, km.knee_dof, km.human_qpos, km.human_dof
+        a = km.plugin_ids.act_adr
+        cyl = km.plugin_ids.cylinder
+        stiff = km.mech.interface_stiffness_nm_rad
+        pmax = hp.max_pressure_pa
+        qh_vel = np.diff(qh) / ts  # constant human velocity between samples: exact at the samples
+        status, message = "completed", "ok"
+        every = max(1, n_ticks // 100)
+        t_wall = time.perf_counter()
+        k = 0
+        # Bound once; Python floats in the loop (numpy scalar arithmetic is several times slower).
+        qpos, qvel, act, ctrl = d.qpos, d.qvel, d.act, d.ctrl
+        xpos, xquat, site_xpos = d.xpos, d.xquat, d.site_xpos
+        qh_list, qh_vel_list = qh.tolist(), qh_vel.tolist()
+        vlim = hp.valve_limit
+        pending = deque([0.0] * delay_samples)  # commands computed but not yet acting
+        with km.plugin(d):
+            try:
+                for k in range(n_ticks):
+                    t = k * ts
+                    qhk = qh_list[k]
+                    qpos[hq] = qhk
+                    qvel[hd] = qh_vel_list[k]
+                    q = qpos.item(kq)
+                    p1, p2, xv = act[a : a + 3].tolist()
+                    f_true = stiff * (qhk - q)
+                    meas = suite.measure(t, q, f_true, p1, p2)
+                    if k == 0:
+                        controller.reset(meas)
+                    u = float(controller.update(meas))
+                    if not math.isfinite(u):
+                        raise SimulationDiverged(f"controller returned u = {u} at t = {t:.4f} s")
+                    u_sat = vlim if u > vlim else (-vlim if u < -vlim else u)
+                    if delay_samples:
+                        pending.append(u_sat)
+                        u_sat = pending.popleft()
+                    ctrl[cyl] = u_sat
 
-                diag = controller.diagnostics()
-                if record_poses:  # poses first: they go with the row appended next
-                    bpos, bquat, spos = buf.poses()
-                    bpos[:] = xpos[body_ids]
-                    bquat[:] = xquat[body_ids]
-                    spos[:] = site_xpos[site_ids]
-                # One row, in the order CORE_COLUMNS + EXTRA_COLUMNS + MEAS_COLUMNS + ctrl_*.
-                buf.append([
-                    t, q, qvel.item(kd), qhk, f_true, p1, p2, u_sat, diag.get("x2d", math.nan),
-                    diag.get("x2d_dot", math.nan), xv, cylinder_torque_nm(p1, p2, hp),
-                    meas.q_rad, meas.qdot_rad_s, meas.f_hm_nm, meas.p1_pa, meas.p2_pa,
-                    *map(diag.__getitem__, diag_names),
-                ])  # fmt: skip
+                    diag = controller.diagnostics()
+                    if record_poses:  # poses first: they go with the row appended next
+                        bpos, bquat, spos = buf.poses()
+                        bpos[:] = xpos[body_ids]
+                        bquat[:] = xquat[body_ids]
+                        spos[:] = site_xpos[site_ids]
+                    # One row, in the order CORE_COLUMNS + EXTRA_COLUMNS + MEAS_COLUMNS + ctrl_*.
+                    buf.append([
+                        t, q, qvel.item(kd), qhk, f_true, p1, p2, u_sat, diag.get("x2d", math.nan),
+                        diag.get("x2d_dot", math.nan), xv, cylinder_torque_nm(p1, p2, hp),
+                        meas.q_rad, meas.qdot_rad_s, meas.f_hm_nm, meas.p1_pa, meas.p2_pa,
+                        *map(diag.__getitem__, diag_names),
+                    ])  # fmt: skip
 
-                mujoco.mj_step(m, d, nstep=nsub)
+                    mujoco.mj_step(m, d, nstep=nsub)
 
-                qn, qdn = qpos.item(kq), qvel.item(kd)
-                p1n, p2n = act.item(a), act.item(a + 1)
-                if not (math.isfinite(qn) and math.isfinite(qdn) and p1n < pmax and p2n < pmax):
-                    raise SimulationDiverged(
-                        f"plant diverged at t = {t + ts:.4f} s: q = {qn:.6g} rad, "
-                        f"qdot = {qdn:.6g} rad/s, P1 = {p1n:.6g} Pa, P2 = {p2n:.6g} Pa "
-                        f"(limit {pmax:g} Pa), u = {u_sat:.4g}"
-                    )
-                if progress is not None and k % every == 0:
-                    progress(k / n_ticks)
-        except SimulationDiverged as exc:
-            status, message = "failed", str(exc)
-        except KeyboardInterrupt:
-            status, message = "interrupted", f"interrupted by the user at t = {k * ts:.3f} s"
-    wall = time.perf_counter() - t_wall
-    if progress is not None:
-        progress(1.0)
-    return SimResult(
-        trajectory=buf.trajectory(), status=status, message=message, wall_time_s=wall, physics_steps=buf.n * nsub
-    )
+                    qn, qdn = qpos.item(kq), qvel.item(kd)
+                    p1n, p2n = act.item(a), act.item(a + 1)
+                    if not (math.isfinite(qn) and math.isfinite(qdn) and p1n < pmax and p2n < pmax):
+                        raise SimulationDiverged(
+                            f"plant diverged at t = {t + ts:.4f} s: q = {qn:.6g} rad, "
+                            f"qdot = {qdn:.6g} rad/s, P1 = {p1n:.6g} Pa, P2 = {p2n:.6g} Pa "
+                            f"(limit {pmax:g} Pa), u = {u_sat:.4g}"
+                        )
+                    if progress is not None and k % every == 0:
+                        progress(k / n_ticks)
+            except SimulationDiverged as exc:
+                status, message = "failed", str(exc)
+            except KeyboardInterrupt:
+                status, message = "interrupted", f"interrupted by the user at t = {k * ts:.3f} s"
+        wall = time.perf_counter() - t_wall
+        if progress is not None:
+            progress(1.0)
+        return SimResult(
+            trajectory=buf.trajectory(), status=status, message=message, wall_time_s=wall, physics_steps=buf.n * nsub
+        )

@@ -1023,29 +1023,33 @@ def sweep_throughput(
     """Steady-state runs per second of a Set3 FARC+C3 sweep over ``n_runs`` human seeds.
 
     One process pool per entry of ``workers`` is started and every worker warmed up first
-    (imports, model, native plugin from numba's cache).  Then, ``repeats`` times, the same
-    sweep runs on each pool in turn, so that the pool sizes are compared seconds apart on a
-    machine whose speed drifts.  Each :func:`run_sweep` is timed from its call to the moment
+    (imports, model, native plugin from numba's cache).  Then, ``repeats`` times, a sweep of
+    ``n_runs`` new human seeds runs on each pool in turn, so that the pool sizes are compared
+    seconds apart on a machine whose speed drifts.  Each :func:`run_sweep` is timed from its call to the moment
     its last row is recorded — what a sweep of many runs sees per run.  The fixed costs are
     left out of the rate and reported instead: pool start-up + warm-up, and the pool's
     shutdown at the end (≈ 0.3 s on the 2-core machine for 1 or 2 workers: the workers'
     interpreters exiting), both paid once per sweep.
     """
-    cfg = parse_sweep({
-        "sweep": {"experiment": "set3", "duration_s": float(duration_s)},
-        "grid": {"human_seed": list(range(int(n_runs)))},
-    }, source="sweep_throughput")  # fmt: skip
+    def config(repeat: int) -> SweepConfig:
+        # New human seeds every repeat: the workers' model and motion caches see what a real
+        # sweep of distinct runs sees, not their own previous runs.
+        seeds = list(range(repeat * n_runs, (repeat + 1) * n_runs))
+        return parse_sweep({"sweep": {"experiment": "set3", "duration_s": float(duration_s)},
+                            "grid": {"human_seed": seeds}}, source="sweep_throughput")  # fmt: skip
+
     pools: dict[int, LocalExecutor] = {}
     out: dict[int, Throughput] = {}
     try:
-        for w in workers:
+        for w in dict.fromkeys(workers):  # each pool size once
             t0 = time.perf_counter()
             pools[w] = ex = LocalExecutor(w)
             # As many concurrent warm-ups as workers, so that every worker process is started.
             for fut in [ex.submit(_warm_worker, 0.5) for _ in range(ex.workers)]:
                 fut.result()
             out[w] = Throughput(w, [], time.perf_counter() - t0, math.nan)
-        for _ in range(repeats):
+        for r in range(repeats):
+            cfg = config(r)
             for w, ex in pools.items():
                 out[w].runs_per_s.append(_timed_sweep(cfg, ex, n_runs))
     finally:

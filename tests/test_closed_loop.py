@@ -146,7 +146,7 @@ def test_payload_stability_limit_of_the_paper_gains(payload_kg, stable):
 
 
 def test_reused_mjdata_gives_bit_identical_runs():
-    """simulate() reuses one MjData per model (KneeExoModel.scratch_data); mj_resetDataKeyframe
+    """simulate() reuses one MjData per model (KneeExoModel.borrow_data); mj_resetDataKeyframe
     must restore all of it. A run on a fresh model, the same run after a different run on the
     same model (other seed, other controller, a diverging-free but different state), and again:
     all equal to the last bit (tolerance 0)."""
@@ -164,3 +164,14 @@ def test_reused_mjdata_gives_bit_identical_runs():
         np.testing.assert_array_equal(first[name], fresh[name], err_msg=name)
         np.testing.assert_array_equal(again[name], fresh[name], err_msg=name)
     np.testing.assert_array_equal(again.body_pos_m, fresh.body_pos_m)
+
+
+def test_borrowed_mjdata_is_never_shared_by_two_runs():
+    """While one run holds the model's MjData, another run gets a new one; afterwards the
+    reusable one is handed out again."""
+    km = load_model()
+    with km.borrow_data() as a:
+        with km.borrow_data() as b:
+            assert b is not a
+    with km.borrow_data() as c:
+        assert c is a

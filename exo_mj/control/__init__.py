@@ -9,6 +9,7 @@ user controllers follow.
 * :mod:`.reference_filter` — α1 → (x2d, ẋ2d).
 * :mod:`.motion_loops` — C1 (Eq. 25) and C2/C3 (Eqs. 16–23).
 * :mod:`.cascade` — :class:`CascadeController`, :class:`TrackingController`, :func:`make_controller`.
+* :mod:`.native` — the fused cascade update compiled by numba (``.[fast]``; same results).
 * :mod:`.reduced_order` — the paper's reduced-order plant, for tests.
 """
 

@@ -18,10 +18,11 @@ return, which drives the knee towards negative q (q̇ < 0).
 
 Rules a controller keeps, so that runs are reproducible bit for bit:
 
-* all changing state (integrators, filter states, adaptive estimates) lives in one
-  explicit, immutable state record, which ``reset`` rebuilds from scratch and ``update``
-  replaces (the built-in controllers use NamedTuples: they are rebuilt every sample, and a
-  NamedTuple costs about half of a frozen dataclass to build);
+* all changing state (integrators, filter states, adaptive estimates) is one explicit
+  state, which ``reset`` rebuilds from scratch; the built-in controllers expose it as an
+  immutable record (``state``, NamedTuples, which cost half of a frozen dataclass to build
+  every sample; the fused cascade keeps the same numbers in a float vector and builds the
+  record when ``state`` is read);
 * no global state and no random numbers: the same measurements give the same commands;
 * ``diagnostics()`` returns the values of the last update under a fixed set of keys, which
   is available before the first update as the ``diagnostic_names`` attribute (values are

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import importlib.util
 import math
+import warnings
 from collections.abc import Callable
 from dataclasses import fields
 from typing import Any, NamedTuple
@@ -120,7 +121,7 @@ class CascadeController:
         self._fused = _FusedCascade.build(force_loop, reference_filter, motion_loop, native) if fused else None
 
     @property
-    def fused(self) -> str:
+    def update_path(self) -> str:
         """How updates run: "generic", "fused (python)" or "fused (native)"."""
         if self._fused is None:
             return "generic"
@@ -171,6 +172,7 @@ class CascadeController:
     def config_dict(self) -> dict[str, Any]:
         return {
             "type": type(self).__name__,
+            "update_path": self.update_path,  # provenance; all paths give the same commands
             "nominal": config_dict(self.motion_loop.nominal),
             "force_loop": self.force_loop.config_dict(),
             "reference_filter": self.reference_filter.config_dict(),
@@ -209,6 +211,19 @@ def cascade_pid_law(s, f_hm_nm, q_rad, qdot_rad_s, x1d, x1d_dot, pf, pr, pm):
     return x1, z1, alpha1, x2d, x2d_dot, z2, th1, th2, math.nan, u_raw, u
 
 
+def _native_module(required: bool):
+    """exo_mj.control.native, or None (with a warning) if numba is present but fails to load
+    and the native path was not explicitly asked for."""
+    try:
+        from exo_mj.control import native
+    except Exception as exc:  # numba missing or broken (e.g. an incompatible llvmlite)
+        if required:
+            raise ImportError(f"the native controller path needs a working numba: pip install 'exo-mj[fast]' ({exc})") from exc
+        warnings.warn(f"exo_mj.control: numba failed to load ({exc}); using the Python controller path", stacklevel=3)
+        return None
+    return native
+
+
 class _FusedCascade:
     """State vector, parameter vectors and the fused law of one CascadeController."""
 
@@ -226,16 +241,18 @@ class _FusedCascade:
         if type(motion_loop) not in (ARCMotionLoop, PIDFeedforwardLoop):
             return None
         arc = type(motion_loop) is ARCMotionLoop
+        native_requested = native is True
         if native is None:
             native = importlib.util.find_spec("numba") is not None
         params = [force_loop.law_params, reference_filter.law_params, motion_loop.law_params]
         if arc:
             params.append(motion_loop.nominal.vector)
         if native:
-            try:
-                from exo_mj.control import native as compiled
-            except ImportError as exc:
-                raise ImportError(f"the native controller path needs numba: pip install 'exo-mj[fast]' ({exc})") from None
+            compiled = _native_module(required=native_requested)
+            if compiled is None:
+                native = False
+        if native:
+            compiled.warm_up()  # compile or load now, not inside the first update of a run
             law = compiled.cascade_arc if arc else compiled.cascade_pid
             params = [np.array(p, dtype=np.float64) for p in params]
         else:

@@ -139,6 +139,7 @@ class ForceLoop:
             self.gamma_theta2_per_s2, self.theta1_min_nm_rad, self.theta1_max_nm_rad, self.theta2_min_nm,
             self.theta2_max_nm, self.alpha1_min_rad, self.alpha1_max_rad, 1.0 if smooth else 0.0,
             self.delta1_nm if smooth else math.nan, self.eps1_n2m2s if smooth else math.nan,
+            math.hypot(self.theta1_max_nm_rad - self.theta1_min_nm_rad, self.theta2_max_nm - self.theta2_min_nm),
         ))))  # fmt: skip
 
     def initial_state(self, q0_rad: float, f0_nm: float) -> ForceLoopState:
@@ -171,7 +172,7 @@ class ForceLoop:
 
 # Indices of ForceLoop.law_params.
 (FL_TS, FL_K1, FL_OMEGA1, FL_G1, FL_GAMMA_A, FL_GAMMA_B, FL_TH1_MIN, FL_TH1_MAX, FL_TH2_MIN, FL_TH2_MAX,
- FL_ALPHA1_MIN, FL_ALPHA1_MAX, FL_SMOOTH, FL_DELTA1, FL_EPS1) = range(15)  # fmt: skip
+ FL_ALPHA1_MIN, FL_ALPHA1_MAX, FL_SMOOTH, FL_DELTA1, FL_EPS1, FL_THETA_M) = range(16)  # fmt: skip
 
 
 def force_loop_law(
@@ -190,10 +191,10 @@ def force_loop_law(
     g_a, g_b = p[FL_GAMMA_A], p[FL_GAMMA_B]
     k1s = p[FL_K1]
     if p[FL_G1] != 0.0:
-        k1s += p[FL_G1] * ((g_a * phi1_a) ** 2 + g_b**2)
-    if p[FL_SMOOTH] != 0.0:
-        theta_m = math.hypot(p[FL_TH1_MAX] - p[FL_TH1_MIN], p[FL_TH2_MAX] - p[FL_TH2_MIN])
-        h1 = theta_m * math.hypot(phi1_a, 1.0) + p[FL_DELTA1]
+        ga_phi = g_a * phi1_a  # ‖Γ1φ1‖² = (Γa·φ1a)² + Γb²; squares as x*x (see nominal.py)
+        k1s += p[FL_G1] * (ga_phi * ga_phi + g_b * g_b)
+    if p[FL_SMOOTH] != 0.0:  # h1 = ‖θM‖·‖φ1‖ + δ1
+        h1 = p[FL_THETA_M] * math.sqrt(phi1_a * phi1_a + 1.0) + p[FL_DELTA1]
         k1s += h1 * h1 / (4.0 * p[FL_EPS1])
     alpha1 = alpha1a + k1s * z1 / p[FL_TH1_MIN]
     alpha1 = min(max(alpha1, p[FL_ALPHA1_MIN]), p[FL_ALPHA1_MAX])

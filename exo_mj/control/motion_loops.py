@@ -241,7 +241,8 @@ def arc_law(
     gamma2 = p[AR_GAMMA2]
     k2s = p[AR_K2]
     if p[AR_G2] != 0.0:
-        k2s += p[AR_G2] * (gamma2 * phi2) ** 2
+        g_phi = gamma2 * phi2  # ‖Γ2φ2‖², squared as x*x (see nominal.py)
+        k2s += p[AR_G2] * (g_phi * g_phi)
     if p[AR_SMOOTH] != 0.0:
         h2 = abs(phi2) * 2.0 * th_max + p[AR_DELTA2]
         k2s += h2 * h2 / (4.0 * p[AR_EPS2])

@@ -73,13 +73,15 @@ def _make(source_digest: int):
 cascade_arc, cascade_pid = _make(SOURCE_DIGEST)
 
 
-def warm_up() -> None:
-    """Compile or load both fused updates (the start-up cost, paid once per process)."""
-    import numpy as np
+_VEC = numba.types.float64[::1]
+_F64 = numba.types.float64
+#: The argument types a CascadeController passes (state and parameter vectors, float inputs).
+ARC_SIGNATURE = (_VEC, _F64, _F64, _F64, _F64, _F64, _F64, _VEC, _VEC, _VEC, _VEC)
+PID_SIGNATURE = (_VEC, _F64, _F64, _F64, _F64, _F64, _VEC, _VEC, _VEC)
 
-    s = np.array([0.0, 45.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # x1, θ̂1 = 45 N·m/rad, …
-    pf = np.array([0.01, 20.0, 1.0, 0.0, 0.0, 60.0, 35.0, 90.0, -100.0, 100.0, -1.0, 1.0, 0.0, 0.0, 0.0])
-    pr = np.array([1.0, 0.0, 0.0, 1.0, 0.0, 0.0])
-    n = np.ones(13)
-    cascade_arc(s, 0.0, 0.0, 1.0, 1.0, 0.0, 0.0, pf, pr, np.array([0.01, 30.0, 1.0, 0.0, 1.0, 1.0, 0.02, 0.0, 0.0, 0.0]), n)
-    cascade_pid(s, 0.0, 0.0, 0.0, 0.0, 0.0, pf, pr, np.array([0.01, 30.0, 0.6, 0.0, 0.0, 1.0]))
+
+def warm_up() -> None:
+    """Compile both fused updates for the types a CascadeController passes, or load them from
+    numba's cache (the start-up cost, paid once per process; a no-op afterwards)."""
+    cascade_arc.compile(ARC_SIGNATURE)
+    cascade_pid.compile(PID_SIGNATURE)

@@ -128,8 +128,11 @@ class NominalModel:
 
 
 # -- the model on floats ------------------------------------------------------------------------
-# The methods above and the control laws (exo_mj.control.laws, compiled by numba when it is
-# installed) use these functions on NominalModel.vector: one source for each formula.
+# The methods above and the control laws (the *_law functions of force_loop, motion_loops and
+# cascade, compiled by numba in exo_mj.control.native) use these functions on
+# NominalModel.vector: one source for each formula.  Squares are written x*x, never x**2:
+# numba compiles x**2 to x*x while CPython calls libm pow, which differs in the last bit for
+# a few inputs in 10⁴, and the two paths must agree bit for bit.
 
 #: Fields of NominalModel.vector, in order (the N_* indices).
 VECTOR_FIELDS: tuple[str, ...] = (
@@ -150,7 +153,8 @@ def omega_n_sq(x2_rad: float, n) -> float:
     """D(x2) [1/s²] (see NominalModel.omega_n_sq_1_s2)."""
     v1, v2 = chamber_volumes(x2_rad, n)
     h = n[N_H]
-    return n[N_INV_J] * h * h * n[N_BETA] * (n[N_A1] ** 2 / v1 + n[N_A2] ** 2 / v2) + n[N_GRAV] * math.cos(x2_rad)
+    a1, a2 = n[N_A1], n[N_A2]
+    return n[N_INV_J] * h * h * n[N_BETA] * (a1 * a1 / v1 + a2 * a2 / v2) + n[N_GRAV] * math.cos(x2_rad)
 
 
 def sigma_phi2(x2_rad: float, n) -> tuple[float, float]:
