@@ -17,7 +17,14 @@
   (``startup_cold_s``, a first run);
 * sweep throughput: ``exo_mj.sweep.sweep_throughput``, steady-state runs/s with 1 and 2
   worker processes, alternating pool sizes over ``sweep_repeats`` sweeps; the speed-up is
-  the median of the per-repeat ratios.
+  the median of the per-repeat ratios.  The sweep always uses the embedded model
+  (``model_path`` applies to the other measurements).
+
+What the closed-loop runs include: everything :func:`exo_mj.sim.simulate` does, from
+building the controller to returning the trajectory.  Not included: loading the model and
+building the human motion (done once, as a sweep worker does), and, because ``simulate``
+reuses the model's MjData, building an MjData (0.8 ms, which a single ``exo-mj run`` pays
+once: 0.1 µs per physics step of a 2 s run).
 
 The machines are shared and their speed drifts by tens of per cent over seconds, so a ratio
 of two numbers measured seconds apart is mostly noise.  Every repeat therefore runs each
@@ -212,7 +219,6 @@ def run_bench(
         "closed_loop_generic_controller_vs_raw": ratio("closed_generic", "raw"),
         "repeats": repeats,
         "recording_overhead": ratio("closed", "closed_nopose") - 1.0,
-        "pose_recording_overhead": ratio("closed", "closed_nopose") - 1.0,
         "realtime_factor_closed_loop": 1e6 / (closed_us * steps / seconds) if closed_us > 0 else math.nan,
     }
     if startup:
