@@ -229,3 +229,23 @@ def run_bench(
     if sweep_runs > 0:
         out |= _sweep(sweep_runs, sweep_duration_s, sweep_repeats)
     return out
+
+
+#: The batch issue's targets: (key, comparison, bound, what).
+TARGETS: tuple[tuple[str, str, float, str], ...] = (
+    ("closed_loop_vs_raw", "<=", 1.3, "closed loop vs raw mj_step"),
+    ("sweep_speedup_2_workers", ">=", 1.8, "sweep speed-up with 2 workers"),
+    ("recording_overhead", "<=", 0.10, "recording overhead (fraction)"),
+)
+
+
+def target_lines(out: dict[str, float | int | str]) -> list[str]:
+    """One line per target measured in ``out``: value, bound and whether it is met."""
+    lines = []
+    for key, op, bound, what in TARGETS:
+        v = out.get(key)
+        if not isinstance(v, float) or math.isnan(v):
+            continue
+        met = v <= bound if op == "<=" else v >= bound
+        lines.append(f"{what}: {v:.3g} (target {op} {bound:g}) {'met' if met else 'NOT met'}")
+    return lines

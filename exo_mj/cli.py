@@ -208,14 +208,17 @@ def main(argv: list[str] | None = None) -> int:
             print(res.summary())
             return res.exit_code
         if args.command == "bench":
-            from .bench import run_bench
+            from .bench import run_bench, target_lines
             from .runner import prepare_out_dir
 
             if args.json:
                 prepare_out_dir(args.json.resolve().parent)
             out = run_bench(model_path=args.model, seconds=args.seconds)
+            width = max(map(len, out))
             for k, v in out.items():
-                print(f"{k:>28s}: {v:.4g}" if isinstance(v, float) else f"{k:>28s}: {v}")
+                print(f"{k:>{width}s}: {v:.4g}" if isinstance(v, float) else f"{k:>{width}s}: {v}")
+            for line in target_lines(out):
+                print(line)
             if args.json:
                 args.json.write_text(json.dumps(out, indent=2, sort_keys=True))
             return 0

@@ -226,3 +226,15 @@ def test_delay_and_sensor_options(tmp_path, capsys):
     np.testing.assert_allclose(csv["meas_q_rad"] / quantum, np.round(csv["meas_q_rad"] / quantum), atol=1e-9)
     res = json.loads((out / "result.json").read_text())
     assert res["config"]["delay_samples"] == 2 and res["config"]["sensors"]["encoder_counts_per_rev"] == 512
+
+
+def test_bench_target_lines_judge_each_bound():
+    """Each target is judged against its own bound and direction; unmeasured ones are left out."""
+    from exo_mj.bench import target_lines
+
+    lines = target_lines({"closed_loop_vs_raw": 1.31, "sweep_speedup_2_workers": 1.8,
+                          "recording_overhead": float("nan")})  # fmt: skip
+    assert lines == [
+        "closed loop vs raw mj_step: 1.31 (target <= 1.3) NOT met",
+        "sweep speed-up with 2 workers: 1.8 (target >= 1.8) met",
+    ]
