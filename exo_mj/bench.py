@@ -4,9 +4,10 @@
   (MuJoCo then applies zero user forces): the floor any plugin is compared with;
 * plant: the same call with the Python hydraulic plugin installed, valve held open;
 * fast plant: the same with the native plugin (exo_mj.fastpath, numba), if numba is installed;
-* closed loop: the full loop of exo_mj.sim (FARC+C3 at 100 Hz, sensors, recording) with the
-  native plugin and the native fused controller if numba is installed
-  (``closed_loop_py_us_per_step``: the readable path, Python plugin and generic controller);
+* closed loop: the full loop of exo_mj.sim (FARC+C3 at 100 Hz, sensors, recording) as a
+  user gets it: the native plugin and the fused native controller if numba loads, else the
+  Python plugin and the fused Python controller (``closed_loop_py_us_per_step``: the
+  readable path, Python plugin and generic controller);
 * the same closed loop with the generic (Python) composition of the cascade instead of the
   fused native one (``closed_loop_generic_controller_vs_raw``);
 * recording overhead: the closed loop recording poses for the 3D view against not recording
@@ -50,7 +51,7 @@ from typing import Callable
 import mujoco
 
 from .experiments import configure, human_motion
-from .hydraulics import make_plugin, numba_available
+from .hydraulics import make_plugin, native_usable
 from .model import KneeExoModel, load_model
 from .sim import initial_state, simulate
 
@@ -146,7 +147,7 @@ def run_bench(
     m = km.model
     d = mujoco.MjData(m)
     steps = int(round(seconds / km.dt_s))
-    fast = numba_available()
+    fast = native_usable()
 
     def raw():
         initial_state(km, d, 0.3, 0.3)
@@ -164,28 +165,27 @@ def run_bench(
     cfg = configure("set3", duration_s=seconds)
     human = human_motion(cfg.seed, seconds)
 
-    def closed(fast: bool, record_poses: bool, fused: bool = True):
+    def closed(fast_plugin: bool, record_poses: bool, fused: bool = True):
         def run():
-            # fast: native plugin (and, if fused, the fused native controller); else the
-            # readable Python path: Python plugin, generic Python controller.
-            if fast:
-                ctrl = make_controller("farc", "c3", km.hyd, fused=fused, native=True if fused else None)
-            else:
-                ctrl = make_controller("farc", "c3", km.hyd, fused=False)
-            with _plugin_kind(fast):
+            # fused: the default controller path (native if numba loads, else Python);
+            # fused=False: the generic composition of the components' step methods.
+            ctrl = make_controller("farc", "c3", km.hyd, fused=fused)
+            with _plugin_kind(fast_plugin):
                 simulate(km, ctrl, human, duration_s=seconds, record_poses=record_poses)
 
         return run
 
-    # The variants compared with raw run right after it (the slow Python ones last).
+    # The variants compared with raw run right after it (the slow Python plugin ones last).
     variants: dict[str, Callable[[], None]] = {"raw": raw}
     if fast:
-        variants |= {"fast_plant": plant(True), "closed": closed(True, True), "closed_nopose": closed(True, False),
-                     "closed_generic": closed(True, True, fused=False)}  # fmt: skip
-        variants |= {"plant": plant(False), "closed_python": closed(False, True)}
-    else:
-        variants |= {"closed": closed(False, True), "closed_nopose": closed(False, False), "plant": plant(False)}
-        variants["closed_python"] = variants["closed_generic"] = variants["closed"]
+        variants["fast_plant"] = plant(True)
+    variants |= {
+        "closed": closed(fast, True),
+        "closed_nopose": closed(fast, False),
+        "closed_generic": closed(fast, True, fused=False),
+        "plant": plant(False),
+        "closed_python": closed(False, True, fused=False),
+    }
     # One untimed pass: compile or load the native callbacks, warm caches.
     for fn in variants.values():
         fn()
@@ -204,7 +204,8 @@ def run_bench(
     out: dict[str, float | int | str] = {
         "physics_steps_per_run": steps,
         "timestep_s": km.dt_s,
-        "plugin": "native (numba cfunc)" if fast else "python (numba not installed)",
+        "plugin": "native (numba cfunc)" if fast else "python (numba not installed or not loading)",
+        "controller": make_controller("farc", "c3", km.hyd).update_path,
         "raw_us_per_step": raw_us,
         "plant_us_per_step": plant_us,
         "fast_plant_us_per_step": fast_us,

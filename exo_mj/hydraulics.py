@@ -50,8 +50,10 @@ Importing this module never imports numba; :func:`make_plugin` picks the plugin.
 
 from __future__ import annotations
 
+import functools
 import importlib.util
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass, fields
 
@@ -485,8 +487,30 @@ class HydraulicPlugin:
 
 
 def numba_available() -> bool:
-    """Whether numba can be imported (without importing it)."""
+    """Whether numba is installed (without importing it)."""
     return importlib.util.find_spec("numba") is not None
+
+
+def native_usable() -> bool:
+    """Whether the native paths can be used: numba installed *and* loading (with
+    :mod:`exo_mj.fastpath`).  A numba that is installed but broken (e.g. an llvmlite that does
+    not match it) gives False and one warning, and everything runs on the Python paths."""
+    return numba_available() and _native_imports()
+
+
+@functools.lru_cache(maxsize=1)
+def _native_imports() -> bool:
+    try:
+        import exo_mj.fastpath  # noqa: F401  (imports numba and llvmlite)
+    except Exception as exc:
+        warnings.warn(
+            f"exo_mj: numba is installed but failed to load ({type(exc).__name__}: {exc}); "
+            "using the Python plugin and controller (same results, slower)",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+        return False
+    return True
 
 
 def make_plugin(
@@ -494,12 +518,13 @@ def make_plugin(
 ) -> HydraulicPlugin:
     """The hydraulic plugin bound to ``data``: native (numba, :mod:`exo_mj.fastpath`) or Python.
 
-    ``fast=None`` uses the native plugin when numba is installed, ``True`` requires it (an
-    ImportError names the missing extra), ``False`` selects the readable Python plugin.  Both
-    give the same results (tests/test_fastpath.py).
+    ``fast=None`` uses the native plugin when numba is installed and loads
+    (:func:`native_usable`), ``True`` requires it (an ImportError names the missing extra),
+    ``False`` selects the readable Python plugin.  Both give the same results
+    (tests/test_fastpath.py).
     """
     if fast is None:
-        fast = numba_available()
+        fast = native_usable()
     if not fast:
         return HydraulicPlugin(model, data, hp, ids)
     if not numba_available():

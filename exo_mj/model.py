@@ -100,6 +100,9 @@ class KneeExoModel:
         ticks of the closed loop), while ``mj_resetDataKeyframe``, which every run starts with,
         restores all of it in microseconds; runs are therefore bit-identical whether or not the
         data is reused (tests/test_closed_loop.py).  :func:`exo_mj.sim.simulate` borrows it.
+        Runs cannot overlap in one process anyway (MuJoCo's actuator callbacks are process-wide,
+        and the hydraulic plugin allows one at a time); the lock keeps a second run from
+        resetting the data of a running one before it is refused at the plugin.
         """
         lock, data = self._scratch
         if not lock.acquire(blocking=False):

@@ -85,13 +85,20 @@ def test_fused_cascade_equals_generic(high, low, gains, mode):
     assert any(abs(d["u_raw"]) < 1.0 for d in d_g), "no unsaturated sample"
 
 
+def _bits(values) -> bytes:
+    """The IEEE-754 bit patterns of a flat or nested sequence of floats (−0.0 ≠ 0.0; NaN = NaN)."""
+    flat = np.array(np.asarray(values, dtype=object).ravel().tolist(), dtype=np.float64)
+    return flat.tobytes()
+
+
 def _assert_same(u_f, d_f, s_f, u_g, d_g, s_g) -> None:
-    assert u_f == u_g
-    assert s_f == s_g
+    assert _bits(u_f) == _bits(u_g)
+    flat = lambda st: [[x.force.x1_nm_s, *x.force.theta_hat, *x.filter, *x.motion] for x in st]  # noqa: E731
+    assert _bits(flat(s_f)) == _bits(flat(s_g))
     assert all(type(a.motion) is type(b.motion) for a, b in zip(s_f, s_g))
     for a, b in zip(d_f, d_g):
         assert list(a) == list(DIAGNOSTIC_NAMES) == list(b)
-        assert all(x == y or (math.isnan(x) and math.isnan(y)) for x, y in zip(a.values(), b.values()))
+    assert _bits([list(d.values()) for d in d_f]) == _bits([list(d.values()) for d in d_g])
 
 
 @pytest.mark.parametrize("mode", MODES, ids=lambda m: "native" if m["native"] else "python")
@@ -163,7 +170,7 @@ def test_each_compiled_law_equals_python_on_random_inputs():
     import numba
 
     import exo_mj.control.native  # noqa: F401  (registers the laws with numba)
-    from exo_mj.control import force_loop, motion_loops, nominal, reference_filter
+    from exo_mj.control import force_loop, motion_loops, nominal, projection, reference_filter
 
     rng = np.random.default_rng(11)
     u = lambda lo, hi: float(rng.uniform(lo, hi))  # noqa: E731
@@ -195,6 +202,7 @@ def test_each_compiled_law_equals_python_on_random_inputs():
         motion_loops.pid_law: lambda: (u(-1, 2), u(-2, 2), u(-1, 2), u(-2, 2), u(-1, 1),
                                        np.array([0.01, u(0, 50), u(0, 1), rng.choice([0.0, u(0, 10)]), u(0, 0.1),
                                                  u(0.5, 2)])),  # fmt: skip
+        projection.projected_update: lambda: (u(-2, 2), u(-50, 50), u(-2, -0.5), u(0.5, 2), logu(1e-3, 1)),
         motion_loops.arc_law: lambda: (u(-0.6, 1.5), u(-0.6, 1.5), u(-2, 2), u(0, 2e7), u(0, 2e7), u(-1e3, 1e3),
                                        arc_params(), nominal_vector()),  # fmt: skip
     }
@@ -204,4 +212,57 @@ def test_each_compiled_law_equals_python_on_random_inputs():
             args = draw()
             py = law(*(a if not isinstance(a, np.ndarray) else tuple(a.tolist()) for a in args))
             nb = compiled(*args)
-            assert py == nb, f"{law.__name__}{args}: python {py} != compiled {nb}"
+            assert _bits(py) == _bits(nb), f"{law.__name__}{args}: python {py} != compiled {nb}"
+
+
+@pytest.mark.parametrize("kind", ["int", "float32"])
+def test_other_numeric_inputs_give_the_same_commands_and_no_new_compilation(kind):
+    """Measurements built from ints or float32 are taken as float64 by every path: the
+    commands agree bit for bit, and the compiled law is not specialised again."""
+    conv = int if kind == "int" else np.float32
+    stream = [Measurement(*(conv(round(x)) if kind == "int" else conv(x) for x in m)) for m in RECORDED[:200]]
+    if kind == "int":  # whole numbers only make sense for the time and the pressures
+        stream = [m._replace(q_rad=0.4, qdot_rad_s=0.0, f_hm_nm=1) for m in stream]
+    modes = [dict(fused=False), *MODES]
+    runs = [_run(make_controller("farc", "c3", HYD, **mode), stream) for mode in modes]
+    for other in runs[1:]:
+        _assert_same(*other, *runs[0])
+    if numba_available():
+        from exo_mj.control import native
+
+        assert len(native.cascade_arc.signatures) == 1
+
+
+def test_path_arguments_are_checked():
+    with pytest.raises(ValueError, match="not controller gains"):
+        make_controller("farc", "c3", HYD, fused=0.0)
+    with pytest.raises(ValueError, match="not controller gains"):
+        make_controller("farc", "c3", HYD, native=1.0)
+
+
+def test_broken_numba_falls_back_to_the_python_paths(tmp_path):
+    """An installed numba that fails to import: one warning, then the Python plugin and the
+    fused Python controller, and the run completes."""
+    import subprocess
+    import sys
+
+    fake = tmp_path / "numba"
+    fake.mkdir()
+    (fake / "__init__.py").write_text("raise ImportError('simulated broken numba')\n")
+    code = (
+        "import warnings, sys\n"
+        "from exo_mj.model import load_model\n"
+        "from exo_mj.control import make_controller\n"
+        "from exo_mj.human import Hold\n"
+        "from exo_mj.sim import simulate\n"
+        "km = load_model()\n"
+        "with warnings.catch_warnings(record=True) as w:\n"
+        "    warnings.simplefilter('always')\n"
+        "    ctrl = make_controller('farc', 'c3', km.hyd)\n"
+        "    res = simulate(km, ctrl, Hold(0.4), duration_s=0.5, record_poses=False)\n"
+        "print(ctrl.update_path, res.status, sum('failed to load' in str(x.message) for x in w))\n"
+    )
+    env = {**__import__("os").environ, "PYTHONPATH": str(tmp_path)}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.split() == ["fused", "(python)", "completed", "1"]

@@ -6,9 +6,7 @@
 
 from __future__ import annotations
 
-import importlib.util
 import math
-import warnings
 from collections.abc import Callable
 from dataclasses import fields
 from typing import Any, NamedTuple
@@ -107,6 +105,7 @@ class CascadeController:
         fused: bool = True,
         native: bool | None = None,
     ) -> None:
+        _check_path_args(fused, native)
         ts = {force_loop.sample_time_s, reference_filter.sample_time_s, motion_loop.sample_time_s}
         if len(ts) != 1:
             raise ParameterError(f"CascadeController: components disagree on sample_time_s: {ts}")
@@ -136,6 +135,7 @@ class CascadeController:
 
     def reset(self, meas: Measurement) -> None:
         """x1 = 0, β̂ = β̂(0) (see ForceLoop), filter at rest at the measured q, θ̂e = 0."""
+        meas = Measurement._make(map(float, meas))  # float64, as in update
         self._saturated = False
         self._state = CascadeState(
             self.force_loop.initial_state(meas.q_rad, meas.f_hm_nm),
@@ -151,6 +151,7 @@ class CascadeController:
             return self._fused.update(meas)
         if self._state is None:
             raise RuntimeError("CascadeController.update called before reset")
+        meas = Measurement._make(map(float, meas))  # float64 arithmetic for any numeric input
         # Anti-windup: hold β̂ while the previous command saturated.
         force_state, force = self.force_loop.step(
             self._state.force, meas.t_s, meas.f_hm_nm, adapt=not self._saturated
@@ -211,19 +212,6 @@ def cascade_pid_law(s, f_hm_nm, q_rad, qdot_rad_s, x1d, x1d_dot, pf, pr, pm):
     return x1, z1, alpha1, x2d, x2d_dot, z2, th1, th2, math.nan, u_raw, u
 
 
-def _native_module(required: bool):
-    """exo_mj.control.native, or None (with a warning) if numba is present but fails to load
-    and the native path was not explicitly asked for."""
-    try:
-        from exo_mj.control import native
-    except Exception as exc:  # numba missing or broken (e.g. an incompatible llvmlite)
-        if required:
-            raise ImportError(f"the native controller path needs a working numba: pip install 'exo-mj[fast]' ({exc})") from exc
-        warnings.warn(f"exo_mj.control: numba failed to load ({exc}); using the Python controller path", stacklevel=3)
-        return None
-    return native
-
-
 class _FusedCascade:
     """State vector, parameter vectors and the fused law of one CascadeController."""
 
@@ -241,19 +229,21 @@ class _FusedCascade:
         if type(motion_loop) not in (ARCMotionLoop, PIDFeedforwardLoop):
             return None
         arc = type(motion_loop) is ARCMotionLoop
-        native_requested = native is True
         if native is None:
-            native = importlib.util.find_spec("numba") is not None
+            from exo_mj.hydraulics import native_usable
+
+            native = native_usable()
         params = [force_loop.law_params, reference_filter.law_params, motion_loop.law_params]
         if arc:
             params.append(motion_loop.nominal.vector)
         if native:
-            compiled = _native_module(required=native_requested)
-            if compiled is None:
-                native = False
-        if native:
-            compiled.warm_up()  # compile or load now, not inside the first update of a run
-            law = compiled.cascade_arc if arc else compiled.cascade_pid
+            try:
+                from exo_mj.control import native as compiled
+            except Exception as exc:  # asked for explicitly: say what is missing
+                raise ImportError(
+                    f"the native controller path needs a working numba: pip install 'exo-mj[fast]' ({exc})"
+                ) from exc
+            law = compiled.compiled_law(arc)  # compiled or loaded now, not in a run's first update
             params = [np.array(p, dtype=np.float64) for p in params]
         else:
             law = cascade_arc_law if arc else cascade_pid_law
@@ -268,11 +258,14 @@ class _FusedCascade:
     def update(self, meas: Measurement) -> float:
         if self.s is None:
             raise RuntimeError("CascadeController.update called before reset")
-        x1d, x1d_dot = self.force_loop.x1d(meas.t_s)
+        # float(): one argument type for the compiled law whatever the caller passes (ints,
+        # numpy scalars), and the float64 arithmetic of the generic path, which coerces too.
+        t, q, qdot, f, p1, p2 = map(float, meas)
+        x1d, x1d_dot = map(float, self.force_loop.x1d(t))
         if self.arc:
-            v = self.law(self.s, meas.f_hm_nm, meas.q_rad, meas.p1_pa, meas.p2_pa, x1d, x1d_dot, *self.params)
+            v = self.law(self.s, f, q, p1, p2, x1d, x1d_dot, *self.params)
         else:
-            v = self.law(self.s, meas.f_hm_nm, meas.q_rad, meas.qdot_rad_s, x1d, x1d_dot, *self.params)
+            v = self.law(self.s, f, q, qdot, x1d, x1d_dot, *self.params)
         self.values = v
         return v[10]
 
@@ -360,6 +353,7 @@ def make_controller(
         ValueError: unknown name or override (the message lists the valid ones), or an override
             of a field the name fixes (e.g. a non-zero Γ1 with "fdrc").
     """
+    _check_path_args(fused, native)
     if high is not None and high not in HIGH_LEVEL:
         raise ValueError(f"unknown high-level controller {high!r}; valid: {sorted(HIGH_LEVEL)} or None")
     if low not in LOW_LEVEL:
@@ -393,6 +387,14 @@ def make_controller(
     if high is None:
         return TrackingController(reference, built["motion"])
     return CascadeController(built["force"], built["filter"], built["motion"], fused=fused, native=native)
+
+
+def _check_path_args(fused: Any, native: Any) -> None:
+    if not isinstance(fused, bool) or not (native is None or isinstance(native, bool)):
+        raise ValueError(
+            f"fused = {fused!r} must be True or False and native = {native!r} True, False or None: "
+            "they choose how the cascade runs and are not controller gains"
+        )
 
 
 def _init_fields(cls: type) -> tuple[str, ...]:

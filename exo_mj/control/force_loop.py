@@ -158,7 +158,7 @@ class ForceLoop:
         saturates, when z1 no longer measures the parameter error).  α1 is clamped to
         [alpha1_min_rad, alpha1_max_rad]: a reference outside the joint range cannot be met.
         """
-        x1d, x1d_dot = self.x1d(t_s)
+        x1d, x1d_dot = map(float, self.x1d(t_s))  # float64 whatever x1d returns
         th1, th2 = state.theta_hat
         x1, z1, alpha1, th1n, th2n = force_loop_law(
             state.x1_nm_s, th1, th2, f_hm_nm, x1d, x1d_dot, adapt, self.law_params

@@ -80,8 +80,21 @@ ARC_SIGNATURE = (_VEC, _F64, _F64, _F64, _F64, _F64, _F64, _VEC, _VEC, _VEC, _VE
 PID_SIGNATURE = (_VEC, _F64, _F64, _F64, _F64, _F64, _VEC, _VEC, _VEC)
 
 
+def compiled_law(arc: bool):
+    """The compiled fused update for C2/C3 (``arc``) or C1, compiled for the types a
+    CascadeController passes or loaded from numba's cache, once per process."""
+    law, sig = (cascade_arc, ARC_SIGNATURE) if arc else (cascade_pid, PID_SIGNATURE)
+    if sig not in _READY:
+        if hasattr(law, "compile"):  # not with NUMBA_DISABLE_JIT=1 (then a plain function)
+            law.compile(sig)
+        _READY.add(sig)
+    return law
+
+
+_READY: set[tuple] = set()
+
+
 def warm_up() -> None:
-    """Compile both fused updates for the types a CascadeController passes, or load them from
-    numba's cache (the start-up cost, paid once per process; a no-op afterwards)."""
-    cascade_arc.compile(ARC_SIGNATURE)
-    cascade_pid.compile(PID_SIGNATURE)
+    """Compile or load both fused updates (the start-up cost, paid once per process)."""
+    compiled_law(True)
+    compiled_law(False)
