@@ -16,6 +16,8 @@
   callbacks and the native controller from numba's on-disk cache (``startup_s``;
   ``startup_python_s`` without the native path) or, with an empty cache, compiling them
   (``startup_cold_s``, a first run);
+* memory (with the start-up measurements): peak resident memory of a fresh process before
+  and after a 40 s closed-loop run, and the size of its trajectory;
 * sweep throughput: ``exo_mj.sweep.sweep_throughput``, steady-state runs/s with 1 and 2
   worker processes, alternating pool sizes over ``sweep_repeats`` sweeps; the speed-up is
   the median of the per-repeat ratios.  The sweep always uses the embedded model
@@ -39,6 +41,7 @@ over the repeats is reported as its quartiles (``closed_loop_vs_raw_q1``/``_q3``
 from __future__ import annotations
 
 import contextlib
+import json
 import math
 import os
 import statistics
@@ -95,6 +98,36 @@ def startup_seconds(statement: str, repeats: int = 3, env: dict[str, str] | None
         res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env)
         out.append(float(res.stdout.strip().splitlines()[-1]))
     return statistics.median(out)
+
+
+_MEMORY = """
+import json, resource
+from exo_mj.control import make_controller
+from exo_mj.experiments import human_motion
+from exo_mj.model import load_model
+from exo_mj.sim import simulate
+rss = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB -> MiB
+km = load_model(); ctrl = make_controller("farc", "c3", km.hyd); human = human_motion(0, {d})
+before = rss()
+tr = simulate(km, ctrl, human, duration_s={d}).trajectory
+arrays = [*tr.columns.values(), tr.body_pos_m, tr.body_quat, tr.site_pos_m]
+print(json.dumps([before, rss(), sum(a.nbytes for a in arrays) / 2**20]))
+"""
+
+
+def memory_mib(duration_s: float = 40.0) -> dict[str, float]:
+    """Peak resident memory [MiB] of a fresh process before and after one closed-loop run of
+    ``duration_s`` (Set3 FARC+C3, poses recorded), and the size of its trajectory [MiB]."""
+    res = subprocess.run([sys.executable, "-c", _MEMORY.format(d=float(duration_s))], capture_output=True,
+                         text=True, check=True)  # fmt: skip
+    before, after, traj = json.loads(res.stdout.strip().splitlines()[-1])
+    return {
+        "memory_run_duration_s": duration_s,
+        "peak_rss_before_run_mib": before,
+        "peak_rss_after_run_mib": after,
+        "trajectory_mib": traj,
+        "trajectory_kib_per_simulated_s": traj * 1024 / duration_s,
+    }
 
 
 def cold_startup_seconds() -> float:
@@ -227,6 +260,8 @@ def run_bench(
         out["startup_s"] = startup_seconds(_STARTUP_FAST, 3) if fast else out["startup_python_s"]
         out["startup_fast_extra_s"] = out["startup_s"] - out["startup_python_s"]
         out["startup_cold_s"] = cold_startup_seconds() if fast else out["startup_python_s"]
+    if startup:
+        out |= memory_mib()
     if sweep_runs > 0:
         out |= _sweep(sweep_runs, sweep_duration_s, sweep_repeats)
     return out
