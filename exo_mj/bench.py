@@ -40,7 +40,6 @@ over the repeats is reported as its quartiles (``closed_loop_vs_raw_q1``/``_q3``
 
 from __future__ import annotations
 
-import contextlib
 import json
 import math
 import os
@@ -55,7 +54,7 @@ import mujoco
 
 from .experiments import configure, human_motion
 from .hydraulics import make_plugin, native_usable
-from .model import KneeExoModel, load_model
+from .model import load_model
 from .sim import initial_state, simulate
 
 _STARTUP_PYTHON = "import exo_mj.sim, exo_mj.control"
@@ -73,21 +72,6 @@ def _interleaved_times(variants: dict[str, Callable[[], None]], repeats: int) ->
             fn()
             times[name].append(time.perf_counter() - t0)
     return times
-
-
-@contextlib.contextmanager
-def _plugin_kind(fast: bool):
-    """Make ``KneeExoModel.plugin`` (what exo_mj.sim installs) return the chosen plugin."""
-    original = KneeExoModel.plugin
-
-    def plugin(self, data, *args, **kwargs):
-        return make_plugin(self.model, data, self.hyd, self.plugin_ids, fast=fast)
-
-    KneeExoModel.plugin = plugin
-    try:
-        yield
-    finally:
-        KneeExoModel.plugin = original
 
 
 def startup_seconds(statement: str, repeats: int = 3, env: dict[str, str] | None = None) -> float:
@@ -203,8 +187,7 @@ def run_bench(
             # fused: the default controller path (native if numba loads, else Python);
             # fused=False: the generic composition of the components' step methods.
             ctrl = make_controller("farc", "c3", km.hyd, fused=fused)
-            with _plugin_kind(fast_plugin):
-                simulate(km, ctrl, human, duration_s=seconds, record_poses=record_poses)
+            simulate(km, ctrl, human, duration_s=seconds, record_poses=record_poses, native_plugin=fast_plugin)
 
         return run
 

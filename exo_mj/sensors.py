@@ -46,7 +46,7 @@ class SensorSuite:
 
     def measure(self, t_s: float, q_rad: float, f_hm_nm: float, p1_pa: float, p2_pa: float) -> Measurement:
         p = self.params
-        qm = round(q_rad / self._res) * self._res  # = self.quantise(q_rad), inlined
+        qm = self.quantise(q_rad)
         v_raw = (qm - self._q_prev) / p.sample_time_s
         self._v = v = self._a * self._v + (1.0 - self._a) * v_raw
         self._q_prev = qm

@@ -19,7 +19,7 @@ from typing import Callable, Protocol
 import mujoco
 import numpy as np
 
-from .hydraulics import cylinder_torque_nm, null_pressures
+from .hydraulics import cylinder_torque_kernel, null_pressures, param_vector
 from .measurement import Measurement
 from .model import KneeExoModel
 from .params import ParameterError, SensorParams
@@ -108,6 +108,7 @@ def simulate(
     record_poses: bool = True,
     progress: Callable[[float], None] | None = None,
     delay_samples: int = 0,
+    native_plugin: bool | None = None,
 ) -> SimResult:
     """Run one closed-loop simulation.
 
@@ -125,7 +126,11 @@ def simulate(
         delay_samples: computation/transport delay of the valve command in whole samples; the
             command computed at t_k acts from t_(k+delay) (0: at once, as in the paper's
             design; real 100 Hz rigs have up to one sample).  Column ``u`` is what acts.
+        native_plugin: the hydraulic plugin (KneeExoModel.plugin): None = native if numba
+            loads, True = native, False = the readable Python one; same results.
     """
+    if not (native_plugin is None or isinstance(native_plugin, bool)):
+        raise ParameterError(f"native_plugin = {native_plugin!r} must be True, False or None")
     if not (isinstance(delay_samples, int) and 0 <= delay_samples <= 100):
         raise ParameterError(f"delay_samples = {delay_samples!r} must be a whole number in [0, 100]")
     if not (isinstance(duration_s, (int, float)) and math.isfinite(duration_s) and 0 < duration_s <= 3600.0):
@@ -165,6 +170,7 @@ def simulate(
         body_ids = _index(km.body_ids) if record_poses else None
         site_ids = _index(km.site_ids) if record_poses else None
         hp = km.hyd
+        prm = param_vector(hp)  # for the per-tick cylinder torque
         kq, kd, hq, hd = km.knee_qpos, km.knee_dof, km.human_qpos, km.human_dof
         a = km.plugin_ids.act_adr
         cyl = km.plugin_ids.cylinder
@@ -181,7 +187,7 @@ def simulate(
         qh_list, qh_vel_list = qh.tolist(), qh_vel.tolist()
         vlim = hp.valve_limit
         pending = deque([0.0] * delay_samples)  # commands computed but not yet acting
-        with km.plugin(d):
+        with km.plugin(d, fast=native_plugin):
             try:
                 for k in range(n_ticks):
                     t = k * ts
@@ -212,7 +218,7 @@ def simulate(
                     # One row, in the order CORE_COLUMNS + EXTRA_COLUMNS + MEAS_COLUMNS + ctrl_*.
                     buf.append([
                         t, q, qvel.item(kd), qhk, f_true, p1, p2, u_sat, diag.get("x2d", math.nan),
-                        diag.get("x2d_dot", math.nan), xv, cylinder_torque_nm(p1, p2, hp),
+                        diag.get("x2d_dot", math.nan), xv, cylinder_torque_kernel(p1, p2, prm),
                         meas.q_rad, meas.qdot_rad_s, meas.f_hm_nm, meas.p1_pa, meas.p2_pa,
                         *map(diag.__getitem__, diag_names),
                     ])  # fmt: skip

@@ -99,6 +99,22 @@ def _legend_below(fig, ax, extra=(), ncol: int | None = None) -> None:
     fig.legend(handles, labels, loc="outside lower center", ncol=ncol or len(handles), fontsize=8, frameon=False)
 
 
+#: The summary metric shown in the legend of each plotted column: (metric, tag, unit).
+_LEGEND_METRIC = {"f_hm": ("f_hm_nrms", "nrms", "N·m·s/rad"), "qdot_rad_s": ("qdot_rms", "rms", "rad/s")}
+
+
+def _comparison(ts, m, path: Path, title: str, ylabel: str, col: str, runs, lw: float = 0.8,
+                alpha: float = 0.7) -> Path:  # fmt: skip
+    """One column of several runs on one axis, each labelled with its summary metric."""
+    metric, tag, unit = _LEGEND_METRIC[col]
+    fig, (ax,) = _axes(title, ylabel)
+    for key, label, color in runs:
+        ax.plot(ts[key]["t_s"], ts[key][col], lw=lw, color=color, alpha=alpha,
+                label=f"{label}, {tag} {m[key][metric]:.3f} {unit}")  # fmt: skip
+    _legend_below(fig, ax)
+    return _save(fig, path)
+
+
 def make_figures(out: Path, results: dict[str, dict]) -> list[Path]:
     """Figs. 3–9 of the paper from the runs' timeseries.csv; returns the PNG paths."""
     ts = {name: read_timeseries_csv(out / "runs" / name / "timeseries.csv") for name in results}
@@ -129,23 +145,13 @@ def make_figures(out: Path, results: dict[str, dict]) -> list[Path]:
     _legend_below(fig, ax)
     paths.append(_save(fig, out / "fig4_set1_theta_e.png"))
 
-    # Fig. 5: interaction force, Set2.
-    fig, (ax,) = _axes("Fig. 5 — human-machine interaction force, Set2", "F_hm [N·m]")
-    for high, color in (("fdrc", "C3"), ("farc", "C0")):
-        k = f"set2_{high}_c1"
-        ax.plot(ts[k]["t_s"], ts[k]["f_hm"], lw=0.9, color=color, alpha=0.85,
-                label=f"{high.upper()}+C1, nrms {m[k]['f_hm_nrms']:.3f} N·m·s/rad")  # fmt: skip
-    _legend_below(fig, ax)
-    paths.append(_save(fig, out / "fig5_set2_interaction_force.png"))
-
-    # Fig. 6: joint velocity, Set2.
-    fig, (ax,) = _axes("Fig. 6 — joint velocity, Set2", "q̇ [rad/s]")
-    for high, color in (("fdrc", "C3"), ("farc", "C0")):
-        k = f"set2_{high}_c1"
-        ax.plot(ts[k]["t_s"], ts[k]["qdot_rad_s"], lw=0.8, color=color, alpha=0.7,
-                label=f"{high.upper()}+C1, rms {m[k]['qdot_rms']:.3f} rad/s")  # fmt: skip
-    _legend_below(fig, ax)
-    paths.append(_save(fig, out / "fig6_set2_velocity.png"))
+    # Figs. 5 and 6: interaction force and joint velocity, Set2.
+    set2 = [("set2_fdrc_c1", "FDRC+C1", "C3"), ("set2_farc_c1", "FARC+C1", "C0")]
+    paths.append(_comparison(ts, m, out / "fig5_set2_interaction_force.png",
+                             "Fig. 5 — human-machine interaction force, Set2", "F_hm [N·m]", "f_hm", set2, lw=0.9,
+                             alpha=0.85))  # fmt: skip
+    paths.append(_comparison(ts, m, out / "fig6_set2_velocity.png", "Fig. 6 — joint velocity, Set2", "q̇ [rad/s]",
+                             "qdot_rad_s", set2))  # fmt: skip
 
     # Fig. 7: θ̂2 of FARC and α1 vs the human intent q_h, Set2.
     fig, (ax1, ax2) = _axes("Fig. 7 — FARC estimate θ̂2 and human intent α1, Set2 (FARC+C1)", "", nrows=2,
@@ -163,20 +169,12 @@ def make_figures(out: Path, results: dict[str, dict]) -> list[Path]:
     paths.append(_save(fig, out / "fig7_set2_farc_estimate.png"))
 
     # Figs. 8 and 9: interaction force and joint velocity, Set4 (1.72 kg payload).
-    for col, ylabel, metric, unit, fname, title in (
-        ("f_hm", "F_hm [N·m]", "f_hm_nrms", "N·m·s/rad", "fig8_set4_interaction_force.png",
-         "Fig. 8 — human-machine interaction force, Set4 (1.72 kg payload)"),
-        ("qdot_rad_s", "q̇ [rad/s]", "qdot_rms", "rad/s", "fig9_set4_velocity.png",
-         "Fig. 9 — joint velocity, Set4 (1.72 kg payload)"),
-    ):  # fmt: skip
-        fig, (ax,) = _axes(title, ylabel)
-        for low in ("c1", "c2", "c3"):
-            k = f"set4_farc_{low}"
-            tag = "nrms" if metric == "f_hm_nrms" else "rms"
-            ax.plot(ts[k]["t_s"], ts[k][col], lw=0.8, alpha=0.7,
-                    label=f"FARC+{low.upper()}, {tag} {m[k][metric]:.3f} {unit}")  # fmt: skip
-        _legend_below(fig, ax)
-        paths.append(_save(fig, out / fname))
+    set4 = [(f"set4_farc_{low}", f"FARC+{low.upper()}", None) for low in ("c1", "c2", "c3")]
+    paths.append(_comparison(ts, m, out / "fig8_set4_interaction_force.png",
+                             "Fig. 8 — human-machine interaction force, Set4 (1.72 kg payload)", "F_hm [N·m]", "f_hm",
+                             set4))  # fmt: skip
+    paths.append(_comparison(ts, m, out / "fig9_set4_velocity.png", "Fig. 9 — joint velocity, Set4 (1.72 kg payload)",
+                             "q̇ [rad/s]", "qdot_rad_s", set4))  # fmt: skip
     return paths
 
 

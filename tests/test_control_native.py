@@ -267,27 +267,3 @@ def test_broken_numba_falls_back_to_the_python_paths(tmp_path):
     assert out.returncode == 0, out.stderr
     assert out.stdout.split() == ["fused", "(python)", "completed", "1"]
 
-
-def test_second_process_loads_the_native_controller_from_cache():
-    """Start-up: once compiled (by this test session), a fresh process loads both fused
-    updates from numba's on-disk cache (one cache hit each, no miss)."""
-    if not numba_available():
-        pytest.skip("numba not installed")
-    import subprocess
-    import sys
-
-    from exo_mj.control import native
-
-    native.warm_up()  # make sure this process has written the cache
-    code = (
-        "import warnings; warnings.simplefilter('error')\n"
-        "import exo_mj.control.native as n\n"
-        "n.warm_up()\n"
-        "print(sum(n.cascade_arc.stats.cache_hits.values()), sum(n.cascade_arc.stats.cache_misses.values()),\n"
-        "      sum(n.cascade_pid.stats.cache_hits.values()), sum(n.cascade_pid.stats.cache_misses.values()))\n"
-    )
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
-    if "cannot cache" in res.stderr:
-        pytest.skip("no writable numba cache directory on this machine")
-    assert res.returncode == 0, res.stderr
-    assert res.stdout.split() == ["1", "0", "1", "0"]

@@ -26,7 +26,7 @@ import pytest
 from exo_mj import hydraulics as hy
 from exo_mj.control import make_controller
 from exo_mj.experiments import human_motion
-from exo_mj.model import KneeExoModel, load_model
+from exo_mj.model import load_model
 from exo_mj.params import SensorParams
 from exo_mj.sim import initial_state, simulate
 
@@ -53,14 +53,9 @@ def fp():
 
 
 def _simulate(km, fast: bool, controller, human, duration_s: float, sensors=SensorParams(), seed: int = 0):
-    """exo_mj.sim.simulate with the chosen plugin installed by ``km.plugin``."""
-    with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(
-            KneeExoModel,
-            "plugin",
-            lambda self, data, *a, **k: hy.make_plugin(self.model, data, self.hyd, self.plugin_ids, fast=fast),
-        )
-        res = simulate(km, controller, human, duration_s=duration_s, sensors=sensors, seed=seed, record_poses=False)
+    """exo_mj.sim.simulate with the chosen plugin."""
+    res = simulate(km, controller, human, duration_s=duration_s, sensors=sensors, seed=seed, record_poses=False,
+                   native_plugin=fast)  # fmt: skip
     assert res.status == "completed", res.message
     return res.trajectory
 
@@ -246,20 +241,38 @@ def test_python_path_does_not_import_numba():
     subprocess.run([sys.executable, "-c", code], check=True)
 
 
-@needs_numba
-def test_second_process_loads_callbacks_from_cache(fp):
-    """Start-up: once compiled (by the fixture), a fresh process loads both callbacks from
-    numba's on-disk cache instead of compiling them."""
-    code = (
-        "import warnings; warnings.simplefilter('error')\n"
+#: What a fresh process loads, and the cache hits (and misses) it must print.
+_CACHED = {
+    "plugin callbacks": (
         "import exo_mj.fastpath as f\n"
-        "cb = f.callbacks(); print(cb.act_dyn.cache_hits, cb.act_bias.cache_hits)\n"
-    )
-    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+        "cb = f.callbacks(); print(cb.act_dyn.cache_hits, cb.act_bias.cache_hits)\n",
+        ["1", "1"],
+    ),
+    "fused controller": (
+        "import exo_mj.control.native as n\n"
+        "n.warm_up()\n"
+        "print(*(sum(getattr(f.stats, k).values()) for f in (n.cascade_arc, n.cascade_pid)"
+        " for k in ('cache_hits', 'cache_misses')))\n",
+        ["1", "0", "1", "0"],
+    ),
+}
+
+
+@needs_numba
+@pytest.mark.parametrize("what", sorted(_CACHED))
+def test_second_process_loads_native_code_from_cache(fp, what):
+    """Start-up: once compiled (by the fixture and here), a fresh process loads the native
+    plugin's callbacks and the fused controller from numba's on-disk cache, compiling nothing."""
+    from exo_mj.control import native
+
+    native.warm_up()
+    code, expected = _CACHED[what]
+    res = subprocess.run([sys.executable, "-c", "import warnings; warnings.simplefilter('error')\n" + code],
+                         capture_output=True, text=True)  # fmt: skip
     if "cannot cache" in res.stderr:
         pytest.skip("no writable numba cache directory on this machine")
     assert res.returncode == 0, res.stderr
-    assert res.stdout.split() == ["1", "1"]
+    assert res.stdout.split() == expected
 
 
 def test_param_vector_follows_field_order(km):

@@ -211,6 +211,17 @@ def test_library_rhs_equals_the_papers_equation():
     assert r[1] - r0[1] == pytest.approx(h.bulk_modulus_pa / v2 * (ql + cn * (s - 2 * p2)), rel=1e-9)
 
 
+def _kicked_response(km, d, n: int, kick_rad_s: float = 0.01) -> np.ndarray:
+    """Knee angle [rad] over ``n`` physics steps with the plugin, after a velocity kick."""
+    d.qvel[km.knee_dof] = kick_rad_s
+    qs = np.empty(n)
+    with km.plugin(d):
+        for i in range(n):
+            mujoco.mj_step(km.model, d)
+            qs[i] = d.qpos[km.knee_qpos]
+    return qs
+
+
 def test_oil_column_natural_frequency():
     """Closed valve, no leakage/damping/friction/spring: small oscillations about q = 0 have
     ω² = (h²βe(A1²/V1 + A2²/V2) + m g l_c)/J.  Tolerance 0.5 % (period from zero crossings)."""
@@ -221,13 +232,8 @@ def test_oil_column_natural_frequency():
     m.dof_damping[km.knee_dof] = 0.0
     d = mujoco.MjData(m)
     initial_state(km, d, 0.0, 0.0)
-    d.qvel[km.knee_dof] = 0.01
     n = 8000
-    qs = np.empty(n)
-    with km.plugin(d):
-        for i in range(n):
-            mujoco.mj_step(m, d)
-            qs[i] = d.qpos[km.knee_qpos]
+    qs = _kicked_response(km, d, n)
     t = np.arange(1, n + 1) * m.opt.timestep
     zc = np.where((qs[:-1] < 0) & (qs[1:] >= 0))[0]
     tc = t[zc] - qs[zc] / (qs[zc + 1] - qs[zc]) * m.opt.timestep
@@ -343,13 +349,8 @@ def test_null_leakage_damping_matches_linearisation(write_model):
     initial_state(km, d, q0, qh)
     a = km.plugin_ids.act_adr
     d.act[a : a + 3] = (p_mid, p_mid, 0.0)
-    d.qvel[km.knee_dof] = 0.01
     n = 2000
-    qs = np.empty(n)
-    with km.plugin(d):
-        for i in range(n):
-            mujoco.mj_step(m, d)
-            qs[i] = d.qpos[km.knee_qpos] - q0
+    qs = _kicked_response(km, d, n) - q0
     # Linearisation: x = (q, q̇, P1, P2).
     v1, v2 = hp.chamber_volumes_m3(q0)
     h, a1, a2, be = hp.moment_arm_m, hp.area_1_m2, hp.area_2_m2, hp.bulk_modulus_pa
