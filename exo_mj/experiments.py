@@ -179,8 +179,9 @@ TABLE1 = (
 
 
 def set1_reference(t_s: float) -> tuple[float, float]:
-    """The paper's Set1 point-to-point reference (x2d [rad], ẋ2d [rad/s]) at one instant."""
-    q, v = SET1_REFERENCE(np.array([t_s]))
+    """The paper's Set1 point-to-point reference (x2d [rad], ẋ2d [rad/s]) at one instant; before
+    t = 0 (the settling pre-roll) it rests at its start."""
+    q, v = SET1_REFERENCE(np.array([max(t_s, 0.0)]))
     return float(q[0]), float(v[0])
 
 

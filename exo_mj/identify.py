@@ -320,7 +320,7 @@ def run_identify(
         q_safe_rad=safe,
     )
     q0 = float(q_ref[0])
-    res = simulate(km, loop, Hold(q0), duration_s=duration_s, sensors=sensors, seed=seed, q0_rad=q0)
+    res = simulate(km, loop, Hold(q0), duration_s=duration_s, sensors=sensors, seed=seed, q0_rad=q0, settle_s=0.0)
     result = write_outputs(
         command="identify",
         config={"excitation": spec.describe(), "sensors": sensors.__dict__.copy(), "q0_rad": q0},

@@ -24,9 +24,8 @@ def rms(x: np.ndarray) -> float:
 
 
 def _nrms_after(traj: Trajectory, t0_s: float) -> float:
-    """The paper's index over t ≥ t0_s: without the start transient (the run starts from the
-    turbulent-null pressures, not from the leaky valve's equilibrium, and the controllers
-    start from rest)."""
+    """The paper's index over t ≥ t0_s: without the first second, in which the human starts to
+    move (runs start settled, exo_mj.sim.SETTLE_S, so this differs little from the index)."""
     sel = traj["t_s"] >= t0_s
     v = rms(traj["qdot_rad_s"][sel])
     return rms(traj["f_hm"][sel]) / v if sel.any() and v > 0 else math.nan

@@ -219,16 +219,23 @@ def valve_datasheet_from_model(model: mujoco.MjModel) -> ValveDatasheet | None:
         raise ModelError(msg) from None
 
 
-def hydraulics_from_model(model: mujoco.MjModel) -> HydraulicParams:
+def valve_sheet_in_spec(spec: mujoco.MjSpec) -> bool:
+    """Whether the model describes its valve by a data sheet (any ``valve_*`` numeric)."""
+    return any(spec.numeric(key) is not None for key in DATASHEET_NUMERIC_FIELDS)
+
+
+def hydraulics_from_model(model: mujoco.MjModel, overridden: frozenset[str] = frozenset()) -> HydraulicParams:
     """Read and range-check every ``hyd_*``/``knee_*`` numeric of the model.
 
     A model that describes its valve by a data sheet (``valve_*``, see :mod:`exo_mj.rig`) gets
-    the flow gains, null leakage and spool bandwidth derived from it and may not give them too.
+    the flow gains, null leakage and spool bandwidth derived from it and may not give them too,
+    except those named in ``overridden`` (the ``hyd_overrides`` of :func:`load_model`: an
+    explicit override of one coefficient replaces its derivation).
     """
     sheet = valve_datasheet_from_model(model)
     values = {}
     for key, field in HYD_NUMERIC_FIELDS.items():
-        if sheet is not None and key in DERIVED_NUMERICS:
+        if sheet is not None and key in DERIVED_NUMERICS and key not in overridden:
             if mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_NUMERIC, key) >= 0:
                 raise ModelError(
                     f"<numeric {key}> is derived from the valve data sheet (valve_*) the model also gives; "
@@ -237,7 +244,8 @@ def hydraulics_from_model(model: mujoco.MjModel) -> HydraulicParams:
             continue
         values[field] = _numeric(model, key)
     if sheet is not None:
-        values.update({HYD_NUMERIC_FIELDS[key]: value for key, value in sheet.coefficients().items()})
+        derived = {k: v for k, v in sheet.coefficients().items() if k not in overridden}
+        values.update({HYD_NUMERIC_FIELDS[key]: value for key, value in derived.items()})
     try:
         return HydraulicParams(**values)
     except ParameterError as exc:
@@ -315,6 +323,8 @@ def load_model(
                 f"{sorted(HYD_NUMERIC_FIELDS) + sorted(DATASHEET_NUMERIC_FIELDS)}"
             )
         num = spec.numeric(name)
+        if num is None and name in DERIVED_NUMERICS and valve_sheet_in_spec(spec):
+            num = spec.add_numeric(name=name)  # replaces the data sheet's derivation of this one
         if num is None:
             raise ModelError(f"model {p} lacks <numeric name={name!r}>")
         num.data = [float(value)]
@@ -399,7 +409,7 @@ def validate(model: mujoco.MjModel, path: Path, sha: str, edits: dict[str, Any])
             "(the interaction torque is taken as K*(q_h - q))"
         )
     _check_hmi_coupling(model, knee, human, hmi)
-    hyd = hydraulics_from_model(model)
+    hyd = hydraulics_from_model(model, frozenset(edits))
     lo, hi = (float(x) for x in model.jnt_range[knee])
     if not model.jnt_limited[knee]:
         raise ModelError("joint 'knee' must be limited (end stops) so chamber volumes stay positive")

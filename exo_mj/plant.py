@@ -181,6 +181,7 @@ class Plant:
         self._qh_vel: list[float] = []  # (q_h(t_(k+1)) − q_h(t_k))/ts [rad/s]
         self._n = 0  # samples of the human intent available since reset (0: not reset)
         self._k = 0  # current sample
+        self._k0 = 0  # the sample at t = 0 (after the settling samples)
 
     # -- context manager ------------------------------------------------------------------
     def __enter__(self) -> Plant:
@@ -202,21 +203,37 @@ class Plant:
             stack.__exit__(*exc)
 
     # -- the sampled-system interface ---------------------------------------------------
-    def reset(self, human: HumanMotion, n_samples: int, *, seed: int = 0, q0_rad: float | None = None) -> None:
-        """Start a run of ``n_samples`` samples at t = 0.
+    def reset(
+        self,
+        human: HumanMotion,
+        n_samples: int,
+        *,
+        seed: int = 0,
+        q0_rad: float | None = None,
+        settle_samples: int = 0,
+    ) -> None:
+        """Start a run of ``n_samples`` samples at t = 0, after ``settle_samples`` samples of
+        settling before it.
 
         The human intent is sampled once at t_k = k·ts, k = 0..n_samples; the knee starts at
         rest at ``q0_rad`` (default q_h(0)) with the static holding pressures; the sensor
         noise gets a Generator of its own seeded with ``seed`` (the only randomness); the
-        delay line is filled with zeros.
+        delay line is filled with zeros.  Settling samples come first, at
+        t = −settle_samples·ts … −ts, with the human held still at q_h(0): the loop runs
+        through them like through any sample, so plant and controller reach t = 0 in their
+        closed-loop equilibrium at the initial posture.
         """
         d = self._require_data()
         if not (isinstance(n_samples, int) and n_samples >= 1):
             raise ParameterError(f"n_samples = {n_samples!r} must be a whole number ≥ 1")
+        if not (isinstance(settle_samples, int) and settle_samples >= 0):
+            raise ParameterError(f"settle_samples = {settle_samples!r} must be a whole number ≥ 0")
         ts = self.sample_time_s
         qh, _ = human(np.arange(n_samples + 1) * ts)
         if not np.all(np.isfinite(qh)):
             raise ParameterError("the human motion produced non-finite angles")
+        if settle_samples:
+            qh = np.concatenate((np.full(settle_samples, qh[0]), qh))
         q0 = float(qh[0]) if q0_rad is None else float(q0_rad)
         initial_state(self.km, d, q0, float(qh[0]))
         suite = SensorSuite(self.sensor_params, np.random.default_rng(seed))
@@ -225,8 +242,9 @@ class Plant:
         self._qh = qh.tolist()
         self._qh_vel = (np.diff(qh) / ts).tolist()  # constant between samples: exact at the samples
         self._pending = deque([0.0] * self.delay_samples) if self.delay_samples else None
-        self._n = n_samples
+        self._n = settle_samples + n_samples
         self._k = 0
+        self._k0 = settle_samples  # the sample at t = 0
         self._u = 0.0  # initial_state closed the valve
         self._sampled = None
 
@@ -244,7 +262,7 @@ class Plant:
         q = self._qpos.item(self._kq)
         a = self._a
         p1, p2, xv = self._act[a : a + 3].tolist()
-        t = k * self.sample_time_s
+        t = (k - self._k0) * self.sample_time_s
         f = self._stiff * (qh - q)
         self._sampled = (t, q, qh, f, p1, p2, xv)
         return self._measure(t, q, f, p1, p2)
@@ -254,7 +272,8 @@ class Plant:
         through the delay line, then held (zero-order) over the next :meth:`advance`."""
         u = float(u)
         if not math.isfinite(u):
-            raise SimulationDiverged(f"controller returned u = {u} at t = {self._k * self.sample_time_s:.4f} s")
+            t = (self._k - self._k0) * self.sample_time_s
+            raise SimulationDiverged(f"controller returned u = {u} at t = {t:.4f} s")
         vlim = self._vlim
         u = vlim if u > vlim else (-vlim if u < -vlim else u)
         if self._pending is not None:
@@ -273,7 +292,7 @@ class Plant:
             q = self._qpos.item(self._kq)
             a = self._a
             p1, p2, xv = self._act[a : a + 3].tolist()
-            sampled = (k * self.sample_time_s, q, qh, self._stiff * (qh - q), p1, p2, xv)
+            sampled = ((k - self._k0) * self.sample_time_s, q, qh, self._stiff * (qh - q), p1, p2, xv)
         t, q, qh, f, p1, p2, xv = sampled
         tau = cylinder_torque_kernel(p1, p2, self._prm)
         # tuple.__new__ skips the NamedTuple's generated __new__, a Python function
@@ -291,7 +310,7 @@ class Plant:
         a, pmax = self._a, self._pmax
         p1n, p2n = self._act.item(a), self._act.item(a + 1)
         if not (math.isfinite(qn) and math.isfinite(qdn) and p1n < pmax and p2n < pmax):
-            t_next = k * self.sample_time_s + self.sample_time_s
+            t_next = (k - self._k0) * self.sample_time_s + self.sample_time_s
             raise SimulationDiverged(
                 f"plant diverged at t = {t_next:.4f} s: q = {qn:.6g} rad, "
                 f"qdot = {qdn:.6g} rad/s, P1 = {p1n:.6g} Pa, P2 = {p2n:.6g} Pa "

@@ -149,7 +149,7 @@ def blocked_port_pressures(xv: float, hp: HydraulicParams) -> tuple[float, float
     return pa, pb
 
 
-def null_pressure_gain_pa(hp: HydraulicParams, du: float = 1e-4) -> float:
+def null_pressure_gain_pa(hp: HydraulicParams, du: float = 1e-5) -> float:
     """Blocked-port pressure gain d(P_A − P_B)/du at null [Pa per unit u] (central difference).
 
     Infinite for a leak-free valve.  ``du`` stays far inside the pressure-metering region (a

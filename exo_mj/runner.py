@@ -136,6 +136,7 @@ def write_outputs(
         "run": {
             "samples": traj.n,
             "physics_steps": res.physics_steps,
+            "settle_s": res.settle_s,
             "wall_time_s": res.wall_time_s,
             "exo_mj": __version__,
             "mujoco": mujoco.__version__,
@@ -285,7 +286,7 @@ def run_replay(
     km = load_model(model_path, interface_stiffness_nm_rad=0.0 if detach_human else None)
     key_qpos = km.model.key_qpos[km.key_home]
     q0, qh0 = float(key_qpos[km.knee_qpos]), float(key_qpos[km.human_qpos])
-    res = simulate(km, replay, Hold(qh0), duration_s=duration, sensors=sensors, seed=seed, q0_rad=q0)
+    res = simulate(km, replay, Hold(qh0), duration_s=duration, sensors=sensors, seed=seed, q0_rad=q0, settle_s=0.0)
     return write_outputs(
         command="replay",
         config={

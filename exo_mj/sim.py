@@ -4,7 +4,10 @@ Plant, controller and recorder are separate, joined by one short loop.  Every sa
 ts (10 ms by default) the plant places the human limb and samples its sensors, the
 controller turns the :class:`~exo_mj.measurement.Measurement` into a valve command, the plant
 holds that command (zero-order hold) over ``ts/dt`` physics steps, and the recorder stores the
-ground truth at the sampling instant, the measurement and the controller's diagnostics.  A
+ground truth at the sampling instant, the measurement and the controller's diagnostics.  Before t = 0 the same loop runs unrecorded for
+:data:`SETTLE_S` with the human held still at q_h(0) (the settling pre-roll), so that every run
+starts with plant and controller settled at the initial posture, as on a rig where the
+controller is on before a trial begins.  A
 diverging plant (non-finite state or a pressure above ``hyd_max_pressure_pa``) and Ctrl-C both
 end the run early with a partial trajectory and a status, never with lost data.
 """
@@ -22,7 +25,13 @@ from .params import MAX_DURATION_S, ParameterError, SensorParams
 from .plant import HumanMotion, Plant, PlantTruth, SimulationDiverged, initial_state, substeps_per_sample
 from .trajectory import Trajectory, TrajectoryBuffer
 
-__all__ = ["SimResult", "SimulationDiverged", "initial_state", "simulate", "substeps_per_sample"]
+__all__ = ["SETTLE_S", "SimResult", "SimulationDiverged", "initial_state", "simulate", "substeps_per_sample"]
+
+#: Settling pre-roll before t = 0 [s]: the closed loop runs with the human still.  The
+#: slowest settling of the built-in loops is the adaptation of θ̂e (C3, poles at −k2/2 =
+#: −5 1/s) and of θ̂2 (FARC), both within about a second; 2 s leaves them settled, and the
+#: test of the settled start checks it on every Set2–Set4 row.
+SETTLE_S = 2.0
 
 
 @dataclass
@@ -33,7 +42,8 @@ class SimResult:
     status: str  #: "completed", "interrupted" or "failed"
     message: str
     wall_time_s: float
-    physics_steps: int
+    physics_steps: int  #: physics steps taken, settling pre-roll included
+    settle_s: float = 0.0  #: settling pre-roll run before t = 0 [s]
 
 
 def simulate(
@@ -49,6 +59,7 @@ def simulate(
     progress: Callable[[float], None] | None = None,
     delay_samples: int = 0,
     native_plugin: bool | None = None,
+    settle_s: float = SETTLE_S,
 ) -> SimResult:
     """Run one closed-loop simulation.
 
@@ -68,6 +79,9 @@ def simulate(
             design; real 100 Hz rigs have up to one sample).  Column ``u`` is what acts.
         native_plugin: the hydraulic plugin (KneeExoModel.plugin): None = native if numba
             loads, True = native, False = the readable Python one; same results.
+        settle_s: settling pre-roll before t = 0 [s] (module docstring), in [0, MAX_DURATION_S];
+            rounded to whole samples; 0 starts the loop at t = 0 from the static holding
+            pressures (open-loop replays and the identification's excitation do).
     """
     plant = Plant(km, sensors, delay_samples=delay_samples, native_plugin=native_plugin)
     ok = isinstance(duration_s, (int, float)) and math.isfinite(duration_s) and 0 < duration_s <= MAX_DURATION_S
@@ -77,20 +91,31 @@ def simulate(
     n_ticks = int(round(duration_s / ts))
     if n_ticks < 1:
         raise ParameterError(f"duration_s = {duration_s} s is shorter than one sample ({ts} s)")
+    ok = isinstance(settle_s, (int, float)) and math.isfinite(settle_s) and 0 <= settle_s <= MAX_DURATION_S
+    if not ok:
+        raise ParameterError(f"settle_s = {settle_s!r} must be a number in [0, {MAX_DURATION_S:g}] s")
+    n_settle = int(round(settle_s / ts))
     with plant:
-        plant.reset(human, n_ticks, seed=seed, q0_rad=q0_rad)
+        plant.reset(human, n_ticks, seed=seed, q0_rad=q0_rad, settle_samples=n_settle)
         names = (plant.body_names, plant.site_names) if record_poses else ((), ())
         buf = TrajectoryBuffer.for_run(PlantTruth._fields, controller.diagnostic_names, n_ticks, *names)
         # Bound once: the loop runs every sample.
         measure, hold, truth, advance = plant.measure, plant.hold, plant.truth, plant.advance
         update, diagnostics, record = controller.update, controller.diagnostics, buf.record
-        status, message, k = "completed", "ok", 0
+        status, message, k, settled = "completed", "ok", 0, 0
         every = max(1, n_ticks // 100)
         t_wall = time.perf_counter()
         try:
+            for settled in range(n_settle):  # unrecorded, the human still at q_h(0)
+                meas = measure()
+                if settled == 0:
+                    controller.reset(meas)
+                hold(update(meas))
+                advance()
+            settled = n_settle
             for k in range(n_ticks):
                 meas = measure()
-                if k == 0:
+                if k == 0 and n_settle == 0:
                     controller.reset(meas)
                 hold(update(meas))  # acts during [t_k, t_k + ts)
                 if record_poses:
@@ -100,9 +125,10 @@ def simulate(
                 if progress is not None and k % every == 0:
                     progress(k / n_ticks)
         except SimulationDiverged as exc:
-            status, message = "failed", str(exc)
+            status, message = "failed", str(exc) + ("" if settled == n_settle else " (during the settling pre-roll)")
         except KeyboardInterrupt:
-            status, message = "interrupted", f"interrupted by the user at t = {k * ts:.3f} s"
+            t_now = k * ts if settled == n_settle else (settled - n_settle) * ts
+            status, message = "interrupted", f"interrupted by the user at t = {t_now:.3f} s"
         wall = time.perf_counter() - t_wall
     if progress is not None:
         progress(1.0)
@@ -111,5 +137,6 @@ def simulate(
         status=status,
         message=message,
         wall_time_s=wall,
-        physics_steps=buf.n * plant.substeps,
+        physics_steps=(settled + buf.n) * plant.substeps,
+        settle_s=n_settle * ts,
     )

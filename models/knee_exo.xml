@@ -50,31 +50,35 @@
     <!-- Moment arm h: not given by the paper.  0.05 m is typical of knee-exoskeleton cylinder
          mounts and gives a peak torque h*A1*Ps = 72 N*m, the order of knee torques in gait. -->
     <numeric name="hyd_moment_arm_m" data="0.05"/>
-    <!-- Flow gains: not given by the paper.  Chosen so the no-load velocity gain equals the
-         paper's velocity feed-forward: kq1 = (1/VF)*A1*h/sqrt((Ps-Pr)/2), VF = 0.6 (docs/notes.md §2),
-         and kq2 = kq1*A2/A1 (matched, symmetric-flow spool). [m^3/s per unit u per sqrt(Pa)] -->
-    <numeric name="hyd_flow_gain_1" data="1.7359380963850853e-08"/>
-    <numeric name="hyd_flow_gain_2" data="6.248714153442176e-09"/>
-    <!-- Leakage.  A zero-lap valve with no leakage leaves the oil-column mode almost undamped
-         (zeta ~ 0.01) and every controller of the paper excites it (docs/notes.md §2); real cylinders
-         and valves leak, and that leakage is what damps the mode here.  Two paths, 1e-12
-         m^3/(s*Pa) each (chosen on damping, cavitation and stability grounds, not on Table 1;
-         docs/results.md "Leakage"):
-         * internal (cross-piston) leakage, chamber 1 <-> 2: 0.06 L/min at 1 MPa across the piston;
-         * valve null leakage, a laminar conductance on each metering edge P->A, A->T, P->B, B->T:
-           0.27 L/min tare flow at 4.6 MPa, ~17 % of this small valve's rated flow.
-         Cross-piston leakage alone (2e-12, docs/notes.md §2) lets the meter-in chamber cavitate when the
-         load overruns; null leakage alone (2e-12 per edge) biases the valve more.  Note that
-         at a centred spool null leakage drives both chambers to (Ps+Pr)/2, so the single-rod
-         cylinder pushes with -h*(A1-A2)*(Ps+Pr)/2 = -23 N*m: holding still needs a valve bias. -->
-    <numeric name="hyd_leakage_m3_s_pa" data="1.0e-12"/>
-    <numeric name="hyd_null_leakage_m3_s_pa" data="1.0e-12"/>
+    <!-- ===== Servo valve, entered as its data sheet gives it (exo_mj.rig derives kq1, kq2, the
+         null-leakage conductance and the spool bandwidth at load; sources and derivation in
+         models/README.md "Valve"). =====
+         A Moog G771-class two-stage servo valve (ISO 10372-02, the smallest published rating of
+         a standard industrial servo valve that covers this rig's 1.9 L/min at 0.1 m/s piston speed). -->
+    <!-- Rated flow 4 L/min at 35 bar per metering land (70 bar valve drop), data sheet. -->
+    <numeric name="valve_rated_flow_m3_s" data="6.666666666666667e-05"/>
+    <numeric name="valve_rated_dp_pa" data="7.0e6"/>
+    <!-- Symmetric (critically lapped, closed-centre) spool: the same flow gain on both ports. -->
+    <numeric name="valve_flow_ratio" data="1.0"/>
+    <!-- Spool leakage at null, ports blocked, at 210 bar.  The leakage table of the data sheet was
+         not available; this is the spool leakage that gives the published null pressure gain of
+         servo valves, 60 % of Ps per 1 % of input (middle of "normally 60-80 %").  Its pilot
+         flow drains to tank and never reaches the ports, so it is 0 here: replace both with the
+         sheet's internal leakage and pilot flow when you have them. -->
+    <numeric name="valve_internal_leakage_m3_s" data="4.08e-6"/>
+    <numeric name="valve_pilot_flow_m3_s" data="0.0"/>
+    <numeric name="valve_leakage_dp_pa" data="2.1e7"/>
+    <!-- Spool bandwidth: 0-100 % step in 4 ms at 210 bar (data sheet) is a first-order tau of
+         1.74 ms (90 % rise = 2.3 tau), 91 Hz; the nozzle-flapper pilot's flow scales with
+         sqrt(supply), so at this rig's 46 bar the spool is sqrt(46/210) = 0.47 times as fast: 43 Hz. -->
+    <numeric name="valve_bandwidth_hz" data="43.0"/>
+    <!-- Cross-piston leakage, chamber 1 <-> 2: PTFE piston seals of servo cylinders are close to
+         leak-free; 1e-14 m^3/(s*Pa) is 2.7 mL/min at the full 4.55 MPa across the piston, the
+         single-mL/min level precision cylinders are specified at (models/README.md "Cylinder"). -->
+    <numeric name="hyd_leakage_m3_s_pa" data="1.0e-14"/>
     <!-- Laminar region of the orifice: flow ~ dP/sqrt(dP_lam) for |dP| << dP_lam, so dQ/dP stays
          finite at dP = 0 (as Simscape Fluids / Modelica orifices do).  5e4 Pa ~ 1 % of Ps. -->
     <numeric name="hyd_laminar_dp_pa" data="5.0e4"/>
-    <!-- First-order spool dynamics; 0 = ideal valve x_v = u as in the paper.  377 rad/s
-         (60 Hz) is the order of the -90 deg frequency of compact servo/proportional valves. -->
-    <numeric name="hyd_spool_bandwidth_rad_s" data="377.0"/>
     <numeric name="hyd_valve_limit" data="1.0"/>               <!-- |u| <= 1 (+-10 V command) -->
     <!-- Cavitation floor of both chambers (absolute pressure, ~vapour/air-release level). -->
     <numeric name="hyd_cavitation_pa" data="1.0e3"/>

@@ -244,7 +244,9 @@ def test_delay_and_sensor_options(tmp_path, capsys):
     assert code == 0
     csv = read_timeseries_csv(out / "timeseries.csv")
     np.testing.assert_array_equal(csv["u"][2:], csv["ctrl_u"][:-2])
-    assert csv["u"][0] == 0.0 and csv["u"][1] == 0.0
+    # The first two acting commands were computed in the settling pre-roll: nonzero, and saturated
+    # like any other.
+    assert all(abs(csv["u"][i]) <= 1.0 for i in (0, 1))
     quantum = 2 * np.pi / 512
     np.testing.assert_allclose(csv["meas_q_rad"] / quantum, np.round(csv["meas_q_rad"] / quantum), atol=1e-9)
     res = json.loads((out / "result.json").read_text())

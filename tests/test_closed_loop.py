@@ -125,15 +125,24 @@ def test_force_loop_holds_estimates_and_clamps_reference():
     assert loop.step(state, 0.0, -500.0)[1].alpha1_rad == -0.6
 
 
-@pytest.mark.parametrize("payload_kg, stable", [(1.72, True), (2.2, True), (3.0, False)])
-def test_payload_stability_limit_of_the_paper_gains(payload_kg, stable):
-    """FARC+C3 with the paper's gains, human holding still at 0.4 rad: bounded and calm with
-    the paper's 1.72 kg and at 2.2 kg (joint velocity rms after 2 s < 0.1 rad/s: encoder-count
-    chatter is ≈ 0.05 rad/s), but a limit cycle with valve saturation at 3 kg — the stability
-    limit the README reports (between 2.2 and 2.6 kg).  Guards both the margin and its report."""
+PAPER_LOW_LEVEL = {"k2_per_s": 30.0, "gamma2_per_s2": 200.0}  #: the paper's C3 gains (k2; γ2 scaled)
+
+
+@pytest.mark.parametrize(
+    "payload_kg, gains, stable",
+    [(1.72, None, True), (3.0, None, True), (5.0, None, False), (0.0, PAPER_LOW_LEVEL, False)],
+    ids=["1.72kg", "3kg", "5kg", "paper-gains-0kg"],
+)
+def test_payload_stability_limit_and_the_paper_gains(payload_kg, gains, stable):
+    """FARC+C3, human holding still at 0.4 rad, on the data-sheet rig: with the default
+    k2 = 10 1/s bounded and calm with the paper's 1.72 kg and at 3 kg (joint velocity rms after
+    2 s < 0.1 rad/s: encoder-count chatter is a few hundredths), but a limit cycle at 5 kg (the
+    payload's inertia and gravity stiffness lower the oil column's frequency); with the paper's
+    k2 = 30 1/s a limit cycle (> 0.3 rad/s) with no payload at all, the oil-column finding the
+    docs report.  Guards both the margins and their report."""
     from exo_mj.experiments import build_experiment, configure
 
-    km, ctrl, _ = build_experiment(configure("set3", payload_kg=payload_kg, duration_s=6.0))
+    km, ctrl, _ = build_experiment(configure("set3", payload_kg=payload_kg, duration_s=6.0), gains=gains)
     tr = simulate(km, ctrl, Hold(0.4), duration_s=6.0, record_poses=False).trajectory
     late = tr["t_s"] > 2.0
     v_rms = float(np.sqrt(np.mean(tr["qdot_rad_s"][late] ** 2)))

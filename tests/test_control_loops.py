@@ -86,17 +86,32 @@ def test_force_loop_bumpless_start():
 
 
 def test_c1_is_eq25():
-    # u = kp·z2 − VF·ẋ2d; exact (same arithmetic).
-    c1 = PIDFeedforwardLoop(NOMINAL)
+    # u = kp·z2 − VF·ẋ2d with the paper's kp = 30, VF = 0.6; exact (same arithmetic).
+    c1 = PIDFeedforwardLoop(NOMINAL, kp_per_rad=30.0, vf_s_per_rad=0.6)
     _, out = c1.step(c1.initial_state(), _meas(q=0.01), 0.0, 0.2)
     assert out.u == 30.0 * 0.01 - 0.6 * 0.2 and out.u_raw == out.u
     assert math.isnan(out.theta_hat_e)
 
 
+def test_c1_default_gains_follow_the_valve():
+    # VF = 1/K_v of the nominal valve (exact: one division) and kp = k_loop·VF; so the nominal
+    # plant q̇ = −K_v·u (reduced-order valve) under C1 gives ż2 = −k_loop·z2 for any valve.
+    for scale in (0.5, 1.0, 2.0):
+        nom = replace(NOMINAL, flow_gain_1=scale * NOMINAL.flow_gain_1, flow_gain_2=scale * NOMINAL.flow_gain_2)
+        c1 = PIDFeedforwardLoop(nom)
+        kv = nom.no_load_velocity_gain_rad_s()
+        assert c1.vf_s_per_rad == 1.0 / kv
+        assert c1.kp_per_rad == c1.loop_gain_per_s * c1.vf_s_per_rad
+        assert c1.kp_per_rad * kv == pytest.approx(c1.loop_gain_per_s, rel=1e-14)
+    # the paper's numbers are the same rule for its valve: kp/VF = 30/0.6 = 50 1/s
+    c1 = PIDFeedforwardLoop(NOMINAL, vf_s_per_rad=0.6, loop_gain_per_s=50.0)
+    assert c1.kp_per_rad == pytest.approx(30.0, rel=1e-15)
+
+
 def test_c1_conditional_integration():
     # With ki > 0 the integral grows while unsaturated and freezes while saturated with z2
     # pushing further into saturation. Exact (additions of ts·z2).
-    c1 = PIDFeedforwardLoop(NOMINAL, ki_per_rad_s=5.0)
+    c1 = PIDFeedforwardLoop(NOMINAL, kp_per_rad=30.0, vf_s_per_rad=0.6, ki_per_rad_s=5.0)
     s, out = c1.step(c1.initial_state(), _meas(q=0.01), 0.0, 0.0)
     assert s.z2_integral_rad_s == 0.01 * 0.01 and out.u == 30.0 * 0.01
     s2, out = c1.step(s, _meas(q=0.5), 0.0, 0.0)
@@ -104,13 +119,13 @@ def test_c1_conditional_integration():
 
 
 def test_arc_saturates_and_freezes_adaptation():
-    # A 0.5 rad error asks for |u| ≫ 1: u is clipped to ±valve_limit, u_raw is reported
+    # A 1 rad error asks for |u| > 1: u is clipped to ±valve_limit, u_raw is reported
     # unclipped and θ̂e does not move (anti-windup). A small error adapts θ̂e. Exact.
     c3 = ARCMotionLoop(NOMINAL)
     s0 = c3.initial_state()
-    s, out = c3.step(s0, _meas(q=0.5), 0.0, 0.0)
+    s, out = c3.step(s0, _meas(q=1.0), 0.0, 0.0)
     assert out.u == 1.0 and out.u_raw > 1.0 and s == s0
-    s, out = c3.step(s0, _meas(q=-0.5), 0.0, 0.0)
+    s, out = c3.step(s0, _meas(q=-1.0), 0.0, 0.0)
     assert out.u == -1.0 and out.u_raw < -1.0 and s == s0
     s, out = c3.step(s0, _meas(q=0.001), 0.0, 0.0)
     assert abs(out.u_raw) < 1.0 and s.theta_hat_e > 0.0
@@ -123,17 +138,21 @@ def test_arc_command_inverts_the_valve_gain():
     q, p1, p2 = 0.2, 3.3e6, 1.1e6
     for x2d_dot in (0.3, -0.3):
         _, out = c2.step(c2.initial_state(), _meas(q=q, p1=p1, p2=p2), q + 0.002, x2d_dot)
-        alpha2 = (x2d_dot - 30.0 * (-0.002)) / NOMINAL.sigma_1_m2(q)
+        alpha2 = (x2d_dot - c2.k2_per_s * (-0.002)) / NOMINAL.sigma_1_m2(q)
         gain = NOMINAL.valve_gain_m2_s(q, p1, p2, alpha2 >= 0, 0.02 * NOMINAL.supply_pressure_pa)
         assert out.u_raw * gain == pytest.approx(alpha2, rel=1e-12)
         assert np.sign(out.u) == -np.sign(x2d_dot)
 
 
 def test_adaptation_scaling_places_linearised_poles():
-    # Scaling note: Γ2·φ̂2(0)² = γ2, so s² + k2·s + Γ2·φ̂2² has roots −10 and −20 1/s.
-    # Tolerance 1e-9 relative (root finding of a quadratic).
+    # Scaling note: Γ2·φ̂2(0)² = γ2, so s² + k2·s + Γ2·φ̂2² has a double root at −k2/2 = −5 1/s
+    # with the defaults (tolerance 1e-6 absolute: a double root is found to √eps), and roots
+    # −10 and −20 1/s with the paper's k2 = 30, γ2 = 200 (tolerance 1e-9 relative).
     c3 = ARCMotionLoop(NOMINAL)
-    poles = np.sort(np.roots([1.0, c3.k2_per_s, c3.gamma2_per_s6 * NOMINAL.phi2_s2(0.0) ** 2]))
+    poles = np.roots([1.0, c3.k2_per_s, c3.gamma2_per_s6 * NOMINAL.phi2_s2(0.0) ** 2])
+    assert poles == pytest.approx([-5.0, -5.0], abs=1e-6)
+    paper = ARCMotionLoop(NOMINAL, k2_per_s=30.0, gamma2_per_s2=200.0)
+    poles = np.sort(np.roots([1.0, paper.k2_per_s, paper.gamma2_per_s6 * NOMINAL.phi2_s2(0.0) ** 2]))
     assert poles == pytest.approx([-20.0, -10.0], rel=1e-9)
     assert c3.theta_e_max_rad_s3 * NOMINAL.phi2_s2(0.0) == pytest.approx(0.6, rel=1e-12)
 

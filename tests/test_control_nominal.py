@@ -1,6 +1,7 @@
 """NominalModel: the reduced-order functions of Eq. 6 and the valve gain of Eq. 22."""
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -30,8 +31,16 @@ def test_omega_n_sq_matches_plant_hydraulic_stiffness():
 def test_velocity_gain_matches_valve_feedforward():
     # With kq1 = (1/VF)·A1·h/√((Ps−Pr)/2), kq2 = kq1·A2/A1 and both ΔP = (Ps−Pr)/2, Eq. 6 gives
     # ẋ2/u = σ·(valve gain) = −(1/VF)·(1 − θ4/D(0)) exactly; this is what makes the paper's
-    # VF = 0.6 the right feedforward for C1. Tolerance 1e-12 relative (rounding only).
-    nominal = NominalModel.from_hydraulics(HYD)
+    # VF = 0.6 the right feedforward for C1 on a valve sized so. Tolerance 1e-12 relative
+    # (rounding only).
+    base = NominalModel.from_hydraulics(HYD)
+    kq1 = (
+        (1.0 / 0.6)
+        * base.area_1_m2
+        * base.moment_arm_m
+        / math.sqrt((base.supply_pressure_pa - base.return_pressure_pa) / 2)
+    )
+    nominal = replace(base, flow_gain_1=kq1, flow_gain_2=kq1 * base.area_2_m2 / base.area_1_m2)
     p_mid = 0.5 * (HYD.supply_pressure_pa + HYD.return_pressure_pa)
     d0 = nominal.omega_n_sq_1_s2(0.0)
     for positive in (True, False):

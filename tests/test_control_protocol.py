@@ -139,7 +139,7 @@ def test_factory_builds_the_paper_variants_and_routes_overrides():
     assert (fdrc.force_loop.gamma_theta1_per_rad2_s2, fdrc.force_loop.gamma_theta2_per_s2) == (0.0, 0.0)
     assert fdrc.motion_loop.gamma2_per_s2 == 0.0
     farc = make_controller("farc", "c3", HYD, stiffness_nm_rad=40.0, k2_per_s=25.0, sample_time_s=0.005)
-    assert farc.force_loop.gamma_theta2_per_s2 == 60.0 and farc.motion_loop.gamma2_per_s2 == 200.0
+    assert farc.force_loop.gamma_theta2_per_s2 == 60.0 and farc.motion_loop.gamma2_per_s2 == 25.0
     assert farc.motion_loop.nominal.stiffness_nm_rad == 40.0 == farc.force_loop.nominal.stiffness_nm_rad
     assert farc.motion_loop.k2_per_s == 25.0
     assert {farc.force_loop.sample_time_s, farc.reference_filter.sample_time_s, farc.motion_loop.sample_time_s} == {

@@ -112,6 +112,7 @@ def _motion_loop_run(low, eps, flow_gain_scale=1.0, duration=0.5):
         eps2_rad2_per_s=eps,
         delta2_rad_s=DELTA2,
         theta_e_velocity_bound_rad_s=0.05,
+        k2_per_s=30.0,  # the paper's k2: Theorem A holds for any k2 > 0; a fast decay sharpens the checks
     )
     nominal = ctrl.motion_loop.nominal
     plant_model = replace(
@@ -168,6 +169,11 @@ def test_theorem_b_farc_removes_the_offset_fdrc_leaves():
         assert r["x2_rad"][-1] == pytest.approx(10.0 / 40.0, rel=1e-3)
 
 
+def _c2_k2(hyd) -> float:
+    """k2 of the default C2 (the C3 criterion below is relative to C2's offset)."""
+    return make_controller(None, "c2", hyd, reference=lambda t: (0.1, 0.0)).motion_loop.k2_per_s
+
+
 @pytest.mark.parametrize("low", ["c1", "c2", "c3"])
 def test_constant_lumped_disturbance(low):
     # Constant θe = 180 rad/s³ (φ2·θe ≈ 0.15 rad/s, inside θe_max = 0.6 rad/s / φ̂2(0)), x2d ≡ 0.1 rad, from rest at
@@ -180,12 +186,13 @@ def test_constant_lumped_disturbance(low):
     plant = ReducedOrderPlant(nominal, theta_e_rad_s3=180.0, x2_rad=0.1)
     r = simulate(ctrl, plant, 3.0, TS, SUBSTEPS)
     z2, x2 = r["ctrl_z2"][-1], r["x2_rad"][-1]
-    c2_offset = nominal.phi2_s2(x2) * 180.0 / 30.0
+    c2_offset = nominal.phi2_s2(x2) * 180.0 / _c2_k2(hyd)
     if low == "c2":
         assert z2 == pytest.approx(c2_offset, rel=0.05)
     elif low == "c1":
         gain = nominal.sigma_1_m2(x2) * nominal.valve_gain_m2_s(x2, plant.p1_pa, plant.p2_pa, True, 0.0)
-        assert z2 == pytest.approx(-nominal.phi2_s2(x2) * 180.0 / (gain * 30.0), rel=0.05)
+        kp = ctrl.motion_loop.kp_per_rad
+        assert z2 == pytest.approx(-nominal.phi2_s2(x2) * 180.0 / (gain * kp), rel=0.05)
     else:
         assert abs(z2) < 1e-3 * c2_offset
         assert r["ctrl_theta_hat_e"][-1] == pytest.approx(180.0, rel=1e-3)

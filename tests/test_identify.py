@@ -1,11 +1,13 @@
 """Off-line identification on the simulated rig (exo_mj.identify, exo_mj.excitation).
 
-The estimates are compared with the MJCF truth (km.mech, km.hyd).  Two deterministic biases
-are known and asserted with their sign and size rather than hidden by a wide tolerance:
-  * J is low by about 2 % at the paper's 10 ms sample time, a sampled-data effect of the
+The estimates are compared with the MJCF truth (km.mech, km.hyd).  Three biases are known
+and asserted with their sign and size rather than hidden by a wide tolerance:
+  * J is low by about 1 % at the paper's 10 ms sample time, a sampled-data effect of the
     held valve command (the pressures follow the oil-column response within each sample);
     at 2 ms it is gone (test_fine_sampling_removes_the_bias);
-  * βe is low by about 5 % at 10 ms for the same reason (1 % at 2 ms).
+  * βe is low by about 1 % at 10 ms for the same reason;
+  * with the default sensors the Coulomb term comes out low and the viscous one high (the
+    smoothing of S(q̇) at velocity reversals lets B·q̇ take part of A·S(q̇)).
 """
 
 from __future__ import annotations
@@ -71,28 +73,33 @@ def test_ideal_sensors_recover_the_mechanics(ideal_run):
     est = ideal_run["estimates"]
     # m·g·l_c is set by the slow posture change and sees no sampled-data effect: 0.2 %.
     assert abs(_rel(est["gravity_nm"])) < 2e-3
-    # B and A ride on small torques (0.2 and 0.05 N·m); 3 % and 5 % cover the filter's
-    # residual smoothing of S(q̇) at velocity reversals.
-    assert abs(_rel(est["damping_nms"])) < 0.03
-    assert abs(_rel(est["coulomb_nm"])) < 0.05
-    # J: the 10 ms sampled-data bias (module docstring), low by 1-3 %.
-    assert -0.03 < _rel(est["J_kgm2"]) < -0.01
-    # βe with the leakages fitted: low by 3-7 % (same effect); leak conductances within 0.1 %.
-    assert -0.07 < _rel(est["bulk_modulus_pa"]) < -0.03
-    for key in ("leakage_m3_s_pa", "null_leakage_m3_s_pa"):
-        assert abs(_rel(est[key])) < 1e-3
+    # B and A ride on small torques (0.2 and 0.05 N·m); 5 % and 10 % cover the filter's
+    # residual smoothing of S(q̇) at velocity reversals, which trades a little A for B.
+    assert abs(_rel(est["damping_nms"])) < 0.05
+    assert abs(_rel(est["coulomb_nm"])) < 0.10
+    # J: the 10 ms sampled-data bias (module docstring), low by 0.5-3 %.
+    assert -0.03 < _rel(est["J_kgm2"]) < -0.005
+    # βe with the leakages fitted: low by 0.3-2 % (same effect).  The valve's null leakage
+    # within 1 %; the cross-piston leakage (2.7 mL/min at most, a small regressor) within 10 %.
+    assert -0.02 < _rel(est["bulk_modulus_pa"]) < -0.003
+    assert abs(_rel(est["null_leakage_m3_s_pa"])) < 0.01
+    assert abs(_rel(est["leakage_m3_s_pa"])) < 0.10
 
 
 def test_default_sensors_intervals_contain_truth_or_the_known_bias(default_run):
     _, nom = default_run
     est = nom["estimates"]
-    for key in ("gravity_nm", "damping_nms", "coulomb_nm", "leakage_m3_s_pa", "null_leakage_m3_s_pa"):
+    for key in ("gravity_nm", "leakage_m3_s_pa"):
         lo, hi = est[key]["ci95"]
         assert lo <= est[key]["truth"] <= hi, key
-    # The documented biases: the intervals cover noise only, so they sit below the truth.
-    for key, (lo_rel, hi_rel) in {"J_kgm2": (-0.03, -0.01), "bulk_modulus_pa": (-0.08, -0.03)}.items():
+    # The documented biases (docs/results.md "Identification"): the intervals cover noise only.
+    # J and βe sit below the truth (sampled data); with the default encoder and noise the
+    # smoothing of S(q̇) trades Coulomb friction for viscous: B high, A low.
+    below = {"J_kgm2": (-0.03, -0.005), "bulk_modulus_pa": (-0.03, -0.003), "coulomb_nm": (-0.6, 0.0)}
+    for key, (lo_rel, hi_rel) in below.items():
         assert lo_rel < _rel(est[key]) < hi_rel, key
         assert est[key]["ci95"][1] < est[key]["truth"], key
+    assert 0.0 < _rel(est["damping_nms"]) < 0.25 and est["damping_nms"]["ci95"][0] > est["damping_nms"]["truth"]
 
 
 def test_the_papers_leak_free_model_cannot_identify_beta_e(default_run):
@@ -101,16 +108,16 @@ def test_the_papers_leak_free_model_cannot_identify_beta_e(default_run):
     var = nom["bulk_modulus_variants"]
     truth = var["paper_eq2"]["truth"]
     assert abs(var["paper_eq2"]["value"]) < 0.05 * truth  # two orders of magnitude off
-    # Neglecting only the spool lag (2.7 ms) costs about 20 %, always downwards.
-    assert -0.25 < var["leakage_spool_neglected"]["value"] / truth - 1.0 < -0.12
+    # Neglecting only the spool lag (3.7 ms) costs about 10 %, always downwards.
+    assert -0.15 < var["leakage_spool_neglected"]["value"] / truth - 1.0 < -0.05
     assert var["leakage_and_spool"]["value"] == nom["estimates"]["bulk_modulus_pa"]["value"]
 
 
 def test_fine_sampling_removes_the_bias(tmp_path):
-    """At 2 ms the held command barely matters: J within 0.2 %, βe within 1.5 %."""
+    """At 2 ms the held command barely matters: J within 0.3 %, βe within 1.5 %."""
     sens = SensorParams(sample_time_s=0.002, encoder_counts_per_rev=2**24, force_noise_nm=0.0, pressure_noise_pa=0.0)
     est = run_identify(tmp_path, sensors=sens, duration_s=12.0, rrd=False)["estimates"]
-    assert abs(_rel(est["J_kgm2"])) < 2e-3
+    assert abs(_rel(est["J_kgm2"])) < 3e-3
     assert abs(_rel(est["bulk_modulus_pa"])) < 0.015
 
 

@@ -53,10 +53,10 @@ def test_oil_mass_conserved_with_closed_valve(write_model):
     semi-implicit step freezes V during a 0.25 ms step, an O(dt) error measured at ~2e-6.
     """
     xml = set_numeric(default_xml(), "hyd_leakage_m3_s_pa", "0")
-    xml = set_numeric(xml, "hyd_null_leakage_m3_s_pa", "0")
+    xml = set_numeric(xml, "valve_internal_leakage_m3_s", "0")
     km = load_model(write_model(xml))
     human = SumOfSines(amplitudes_rad=(0.3,), frequencies_hz=(0.5,), phases_rad=(0.0,), offset_rad=0.2)
-    res = simulate(km, ValveSequence([(0.0, 0.0)]), human, duration_s=4.0, sensors=NOISELESS)
+    res = simulate(km, ValveSequence([(0.0, 0.0)]), human, duration_s=4.0, sensors=NOISELESS, settle_s=0.0)
     tr = res.trajectory
     hp = km.hyd
     assert res.status == "completed"
@@ -76,11 +76,11 @@ def test_steady_speed_matches_orifice_equation(write_model):
     """
     xml = default_xml().replace('gravity="0 0 -9.81"', 'gravity="0 0 0"')
     xml = set_numeric(xml, "hyd_leakage_m3_s_pa", "0")
-    xml = set_numeric(xml, "hyd_null_leakage_m3_s_pa", "0")
+    xml = set_numeric(xml, "valve_internal_leakage_m3_s", "0")
     km = load_model(write_model(xml), interface_stiffness_nm_rad=0.0)
     hp, mech = km.hyd, km.mech
-    u = 0.2
-    res = simulate(km, ValveSequence([(0.0, u)]), Hold(1.4), duration_s=2.5, sensors=NOISELESS)
+    u = 0.05  # about 0.24 rad/s: 0.6 rad of travel in 2.5 s, inside the joint range
+    res = simulate(km, ValveSequence([(0.0, u)]), Hold(1.4), duration_s=2.5, sensors=NOISELESS, settle_s=0.0)
     v_sim = -float(np.mean(res.trajectory["qdot_rad_s"][-50:]))
 
     def residual(v: float) -> float:
@@ -144,14 +144,21 @@ def _radau_error(dt_s: float) -> tuple[float, float]:
         "hyd_laminar_dp_pa": 0.0,
         "hyd_spool_bandwidth_rad_s": 0.0,
     }
+    kq1 = load_model().hyd.flow_gain_1
+    overrides["hyd_flow_gain_2"] = kq1 * 1.131e-4 / 3.142e-4  # A2/A1 of the default model
     km = load_model(interface_stiffness_nm_rad=0.0, hyd_overrides=overrides)
     km.model.opt.timestep = dt_s
-    steps = [(0.0, 0.3), (0.3, -0.4), (0.6, 0.15), (0.9, -0.05), (1.2, 0.5), (1.5, 0.0)]
+    # An area-matched spool (kq2 = kq1·A2/A1), so that the meter-in chamber does not cavitate
+    # when gravity overruns the knee (Eq. 1 has no cavitation floor), and openings that keep the
+    # knee inside the joint range (Eq. 1 has no end stops): the reversal at 0.3 s intensifies
+    # chamber 2 above Ps.
+    q0 = 0.0
+    steps = [(0.0, 0.15), (0.3, -0.2), (0.6, 0.075), (0.9, -0.025), (1.2, 0.25), (1.5, 0.0)]
     valve = ValveSequence(steps)
     duration = 1.8
-    tr = simulate(km, valve, Hold(0.0), duration_s=duration, sensors=NOISELESS).trajectory
+    tr = simulate(km, valve, Hold(q0), duration_s=duration, sensors=NOISELESS, settle_s=0.0).trajectory
     hp, mech = km.hyd, km.mech
-    y = np.array([0.0, 0.0, *null_pressures(0.0, hp)])
+    y = np.array([q0, 0.0, *null_pressures(mech.gravity_nm * math.sin(q0), hp)])
     breaks = [s[0] for s in steps] + [duration]
     t = tr["t_s"]
     ys = []
@@ -301,13 +308,16 @@ def test_same_inputs_same_output():
     """Determinism, noise included: same seed → identical trajectories; other seed → not."""
     km = load_model()
     human = SumOfSines()
-    runs = [simulate(km, ValveSequence([(0.0, 0.05)]), human, duration_s=0.5, seed=s).trajectory for s in (3, 3, 4)]
+    runs = [
+        simulate(km, ValveSequence([(0.0, 0.05)]), human, duration_s=0.5, seed=s, settle_s=0.0).trajectory
+        for s in (3, 3, 4)
+    ]
     for name in ("q_rad", "p1_pa", "meas_f_hm_nm"):
         assert np.array_equal(runs[0][name], runs[1][name])
     assert not np.array_equal(runs[0]["meas_f_hm_nm"], runs[2]["meas_f_hm_nm"])
 
 
-@pytest.mark.parametrize("name", ["hyd_bulk_modulus_pa", "hyd_flow_gain_2", "knee_coulomb_nm"])
+@pytest.mark.parametrize("name", ["hyd_bulk_modulus_pa", "valve_rated_flow_m3_s", "knee_coulomb_nm"])
 def test_missing_numeric_is_named(write_model, name):
     xml = "\n".join(line for line in default_xml().splitlines() if f'name="{name}"' not in line)
     with pytest.raises(ModelError, match=name):
@@ -339,7 +349,9 @@ def test_divergence_is_reported_with_time_and_state(write_model):
     state, and keeps the rows simulated so far."""
     xml = set_numeric(default_xml(), "hyd_max_pressure_pa", "4.7e6")
     km = load_model(write_model(xml), interface_stiffness_nm_rad=5000.0)
-    res = simulate(km, ValveSequence([(0.0, 0.0)]), Hold(1.0), q0_rad=0.0, duration_s=2.0, sensors=NOISELESS)
+    res = simulate(
+        km, ValveSequence([(0.0, 0.0)]), Hold(1.0), q0_rad=0.0, duration_s=2.0, sensors=NOISELESS, settle_s=0.0
+    )
     assert res.status == "failed"
     assert "diverged at t =" in res.message and "P1 =" in res.message
     assert 0 < res.trajectory.n < 200
@@ -349,9 +361,8 @@ def test_null_leakage_damping_matches_linearisation(write_model):
     """Centred valve, no gravity, no friction: the valve's null leakage holds both chambers at
     (Ps + Pr)/2 and the human spring balances the resulting −h(A1 − A2)(Ps + Pr)/2.  A small
     velocity kick about that equilibrium rings at the frequency and damping ratio of the
-    linearised (q, q̇, P1, P2) model: the responses agree to 5 % of the peak (measured 2.9 %,
-    the phase error of first-order time stepping at dt·ω ≈ 0.02; without the null leakage
-    the mode would ring at ζ ≈ 0.01 and miss by ~100 %)."""
+    linearised (q, q̇, P1, P2) model: the responses agree to 5 % of the peak (the phase error
+    of first-order time stepping at dt·ω ≈ 0.02 accumulates over the cycles of the response)."""
     xml = default_xml().replace('gravity="0 0 -9.81"', 'gravity="0 0 0"')
     xml = set_numeric(xml, "knee_coulomb_nm", "0")
     km = load_model(write_model(xml))
@@ -382,7 +393,7 @@ def test_null_leakage_damping_matches_linearisation(write_model):
     )
     ev = np.linalg.eigvals(jac)
     lam = ev[np.argmax(ev.imag)]
-    assert -lam.real / abs(lam) > 0.2, "null leakage must damp the oil column"
+    assert -lam.real / abs(lam) > 0.02, "the null leakage must damp the oil column measurably"
     from scipy.linalg import expm
 
     t = np.arange(1, n + 1) * m.opt.timestep

@@ -96,7 +96,7 @@ def test_closed_valve_without_leakage_holds_still(write_model):
     1e-9 relative of their start (round-off of the torque balance, ~1e-16 relative, grows by
     the oil column's stiffness; observed ≤ 2e-12 rad)."""
     xml = set_numeric(default_xml(), "hyd_leakage_m3_s_pa", "0")
-    xml = set_numeric(xml, "hyd_null_leakage_m3_s_pa", "0")
+    xml = set_numeric(xml, "valve_internal_leakage_m3_s", "0")
     km = load_model(write_model(xml))
     for q0, qh0 in ((0.0, 0.0), (1.0, 1.0), (0.5, 0.7)):
         with Plant(km) as plant:

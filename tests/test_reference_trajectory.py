@@ -1,10 +1,11 @@
 """Short closed-loop runs against reference trajectories stored in tests/data.
 
 The references are Set3 FARC+C3 on the default model, human seed 0, sensor seed 0: 2 s with
-no command delay, and 1 s with one sample of delay.  They were written by the simulation loop
-as it stood before the plant was split out of it; every column must match to the last bit
-(tolerance 0): the run is deterministic and the refactoring of the loop changed no
-floating-point operation.  A deliberate change of physics, control or sensors changes them;
+no command delay, and 1 s with one sample of delay.  They were last written when the default
+rig moved to the data-sheet valve, the low-level gains to the oil-column limit and runs to a
+settled start; every column must match to the last bit (tolerance 0): the run is deterministic,
+and a refactoring changes no floating-point operation.  A deliberate change of physics, control
+or sensors changes them;
 then regenerate with ``python tests/test_reference_trajectory.py`` and say why in the commit.
 """
 

@@ -32,13 +32,19 @@ SHEET = {
 
 
 def _sheet_model(tmp_path, sheet: dict, keep_derived: bool = False):
-    """The default model with its valve described by a data sheet instead of coefficients."""
+    """The default model with its valve data sheet replaced by ``sheet`` (absent keys removed);
+    ``keep_derived`` also gives the coefficients the sheet determines, as a conflicting model would."""
     spec = mujoco.MjSpec.from_file(str(DEFAULT_MODEL_PATH))
-    if not keep_derived:
-        for name in rig.DERIVED_NUMERICS:
+    for name in rig.DATASHEET_NUMERIC_FIELDS:
+        if spec.numeric(name) is not None:
             spec.delete(spec.numeric(name))
     for name, value in sheet.items():
         spec.add_numeric(name=name, data=[value])
+    if keep_derived:
+        for name, value in (
+            rig.ValveDatasheet(**{rig.DATASHEET_NUMERIC_FIELDS[k]: v for k, v in SHEET.items()}).coefficients().items()
+        ):
+            spec.add_numeric(name=name, data=[value])
     path = tmp_path / "sheet.xml"
     path.write_text(spec.to_xml())
     return path

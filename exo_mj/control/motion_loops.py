@@ -7,8 +7,15 @@ Scaling note (low level). The paper's Γ2 = 2e3 is in units that cannot be recov
 (docs/notes.md §2: in SI φ2 ≈ 1/1200 s², so Γ2 = 2e3 would adapt far too slowly to matter). We fix the
 linearised adaptation dynamics instead. With θ̃e = θ̂e − θe and the control law of Eq. 18,
 ż2 = −k2·z2 − φ2·θ̃e and θ̃e' = Γ2·φ2·z2, i.e. s² + k2·s + Γ2·φ2² = 0. Choosing
-Γ2 = γ2/φ̂2(0)² with γ2 = 200 1/s² and k2 = 30 1/s puts the poles at −10 and −20 1/s, so the
-estimate settles in ≈ 0.5 s (within seconds, like the estimates the paper plots). Γ2 is in 1/s⁶.
+Γ2 = γ2/φ̂2(0)² with γ2 = (k2/2)² puts both poles at −k2/2: with the default k2 = 10 1/s,
+γ2 = 25 1/s² and the estimate settles in about a second (within seconds, like the estimates the
+paper plots; the paper's k2 = 30 1/s with γ2 = 200 1/s² puts them at −10 and −20 1/s). Γ2 is in 1/s⁶.
+
+Loop gain (low level). Both loops are designed on the reduced-order model, in which the valve
+is a velocity source; the oil column they neglect is a resonance ω_h, ζ_h that a loop gain k
+destabilises once k > 2·ζ_h·ω_h. The default k2 = 10 1/s (paper: 30) and C1's k_loop = 10 1/s
+(paper: 50) follow from the data-sheet rig's oil column (class docstrings; docs/results.md
+"Oil column"); the paper's gains are one ``--gain`` away.
 """
 
 from __future__ import annotations
@@ -57,24 +64,38 @@ class PIDState(NamedTuple):
 class PIDFeedforwardLoop:
     """C1, Eq. 25: u = kp·z2 − VF·ẋ2d (+ ki·∫z2 dt + kd·ż2, both off by default).
 
-    Signs: u > 0 drives q̇ < 0, so z2 > 0 needs u > 0, and ẋ2d > 0 needs u < 0. VF = 0.6 s/rad
-    is the inverse of the valve's no-load velocity gain (the plant's kq is chosen to match,
-    docs/notes.md §2), so with kp = 30 1/rad the nominal tracking error decays at kp/VF = 50 1/s.
-    ż2 uses the velocity estimate ``meas.qdot_rad_s``. If ki > 0 the integral uses
+    Signs: u > 0 drives q̇ < 0, so z2 > 0 needs u > 0, and ẋ2d > 0 needs u < 0.
+
+    Gains follow the valve. VF is the inverse of the valve's no-load velocity gain K_v
+    (:meth:`NominalModel.no_load_velocity_gain_rad_s`, from the data-sheet flow gains the
+    designer knows), and kp = k_loop·VF, so that the nominal tracking error decays at
+    kp/VF = k_loop whatever the valve. The paper's kp = 30 1/rad, VF = 0.6 s/rad are this rule
+    for its valve with k_loop = 50 1/s. The default k_loop = 10 1/s respects the oil column:
+    a position loop around a velocity-source actuator with a resonance ω_h, ζ_h is stable only
+    for k_loop < 2·ζ_h·ω_h (Routh), and the data-sheet rig's ω_h ≈ 98 rad/s with ζ_h ≈ 0.06–0.2
+    in motion allows about 12–40 1/s; 10 1/s keeps a gain margin of at least about 1.2 and
+    typically 2–4 (docs/results.md "Oil column"). Give ``kp_per_rad``/``vf_s_per_rad`` to set them
+    directly. ż2 uses the velocity estimate ``meas.qdot_rad_s``. If ki > 0 the integral uses
     conditional integration: it is frozen while the valve saturates and z2 would drive u
     further into saturation.
     """
 
-    nominal: NominalModel  #: supplies valve_limit
+    nominal: NominalModel  #: supplies valve_limit and the flow gains behind VF
     sample_time_s: float = 0.01  #: ts [s]
-    kp_per_rad: float = 30.0  #: kp [1/rad]; paper
-    vf_s_per_rad: float = 0.6  #: VF [s/rad]; paper
-    ki_per_rad_s: float = 0.0  #: ki [1/(rad·s)]; paper's C1 is a P + feedforward law
+    kp_per_rad: float | None = None  #: kp [1/rad]; None: k_loop·VF (paper: 30 for its valve)
+    vf_s_per_rad: float | None = None  #: VF [s/rad]; None: 1/K_v of the nominal valve (paper: 0.6 for its valve)
+    loop_gain_per_s: float = 10.0  #: k_loop = kp/VF [1/s] when kp is not given; paper 50 (class doc)
+    ki_per_rad_s: float = 0.0  #: ki [1/(rad·s)]; the paper's C1 is a P + feedforward law
     kd_s_per_rad: float = 0.0  #: kd [s/rad]; off: the encoder is coarse (paper)
     #: (ts, kp, VF, ki, kd, valve_limit) as floats for :func:`pid_law`.
     law_params: tuple[float, ...] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
+        _check(self, {"loop_gain_per_s": _NONNEG})
+        if self.vf_s_per_rad is None:
+            object.__setattr__(self, "vf_s_per_rad", 1.0 / self.nominal.no_load_velocity_gain_rad_s())
+        if self.kp_per_rad is None:
+            object.__setattr__(self, "kp_per_rad", self.loop_gain_per_s * self.vf_s_per_rad)
         _check(
             self,
             {
@@ -143,21 +164,22 @@ class ARCMotionLoop:
 
     Theorem A (Eq. 24): V_s2 = ω2z2²/2 ≤ e^(−λ2t)V_s2(0) + ω2ε2/λ2·(1 − e^(−λ2t)), λ2 = 2k2.
 
-    Defaults: k2 = 30 1/s, ω2 = 1, g2 = 0 (paper); γ2 = 200 1/s² (module scaling note);
-    θe_max = 0.6 rad/s / φ̂2(0): 0.6 rad/s is the velocity that a total leakage conductance of
-    2e-12 m³/(s·Pa) (the plant's cross-piston plus null leakage; docs/notes.md §2) spills across the
-    full Ps − Pr (2e-12·4.55e6/(A1·h) = 0.58 rad/s), the largest slowly varying flow error we
-    expect; on the full plant φ̂2·θ̂e stays inside this bound, which a bound of half the size
-    would not leave room for. min_dp_fraction = 0.02 keeps ΔP ≥ 92 kPa, so the valve gain
-    cannot be taken as less than 1/5 of its mid-pressure value (√(2.28/0.092)).
+    Defaults: k2 = 10 1/s (paper 30; module note "Loop gain"), ω2 = 1, g2 = 0 (paper);
+    γ2 = (k2/2)² = 25 1/s² (module scaling note); θe_max = 0.6 rad/s / φ̂2(0): 0.6 rad/s bounds
+    the slowly varying velocity error φ2·θe that θe lumps together: it is what a leakage
+    conductance of 2e-12 m³/(s·Pa) (ten times the data-sheet valve's spool leakage, a worn valve
+    or seal) spills across the full Ps − Pr (2e-12·4.55e6/(A1·h) = 0.58 rad/s), and well above a
+    25 % flow-gain error at the human's peak speeds (≈ 0.1 rad/s). min_dp_fraction = 0.02 keeps
+    ΔP ≥ 92 kPa, so the valve gain cannot be taken as less than 1/5 of its mid-pressure value
+    (√(2.28/0.092)).
     """
 
     nominal: NominalModel  #: σ, φ2, geometry, valve
     sample_time_s: float = 0.01  #: ts [s]
-    k2_per_s: float = 30.0  #: k2 [1/s]; paper
+    k2_per_s: float = 10.0  #: k2 [1/s]; paper 30 (module note "Loop gain")
     omega2: float = 1.0  #: ω2, weight of V_s2 [-]; paper
     g2: float = 0.0  #: g2 ≥ 0, such that g2·‖Γ2φ2‖² is in 1/s [SI]; paper: 0
-    gamma2_per_s2: float = 200.0  #: γ2 [1/s²], Γ2 = γ2/φ̂2(0)²; C3 200, C2 0
+    gamma2_per_s2: float = 25.0  #: γ2 [1/s²], Γ2 = γ2/φ̂2(0)²; C3 25 = (k2/2)² (paper's k2: 200), C2 0
     theta_e_velocity_bound_rad_s: float = 0.6  #: φ̂2(0)·θe_max [rad/s]
     min_dp_fraction: float = 0.02  #: floor of each ΔP in Eq. 22, as a fraction of Ps [-]
     robust2: str = "linear"  #: α2s2 option, one of ROBUST_OPTIONS

@@ -113,6 +113,20 @@ class NominalModel:
         """φ2(x2) = 1 / D(x2) [s²] (Eq. 6): velocity per unit lumped disturbance θe."""
         return self.sigma_phi2(x2_rad)[1]
 
+    def no_load_velocity_gain_rad_s(self) -> float:
+        """The valve's no-load knee speed per unit command |q̇|/u [rad/s] (what C1's VF inverts).
+
+        With u > 0 chamber 1 is fed and chamber 2 drains, and at no load A1·P1 = A2·P2. Both
+        lands pass the piston's flow, kq1·√(Ps − P1)/A1 = kq2·√(P2 − Pr)/A2 = h·|q̇|; squared,
+        this is linear in P1:  P1 = (kq1²·Ps/A1² + kq2²·Pr/A2²) / (kq1²/A1² + kq2²·A1/A2³).
+        Holds for matched and symmetric spools alike.
+        """
+        h, a1, a2 = self.moment_arm_m, self.area_1_m2, self.area_2_m2
+        c1 = self.flow_gain_1 * self.flow_gain_1 / (a1 * a1)
+        c2 = self.flow_gain_2 * self.flow_gain_2 / (a2 * a2)
+        p1 = (c1 * self.supply_pressure_pa + c2 * self.return_pressure_pa) / (c1 + c2 * a1 / a2)
+        return self.flow_gain_1 * math.sqrt(self.supply_pressure_pa - p1) / (a1 * h)
+
     def valve_gain_m2_s(
         self, x2_rad: float, p1_pa: float, p2_pa: float, opening_positive: bool, min_dp_pa: float
     ) -> float:
