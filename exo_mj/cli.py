@@ -5,6 +5,7 @@
     exo-mj replay  --valve FILE.csv --out DIR
     exo-mj bench   [--json PATH]
     exo-mj sweep   CONFIG.toml --out DIR [--workers N] [--scheduler ADDRESS]
+    exo-mj freqresp --loop low|force [--low c1|c2|c3] [--high fdrc|farc] --out DIR
 
 Bad input ends with one line ``exo-mj: error: …`` on stderr and exit code 2; a failed
 (diverged) run exits 1 and an interrupted one 130, both after writing their partial outputs.
@@ -126,11 +127,55 @@ def build_parser() -> argparse.ArgumentParser:
         help="run on Dask: scheduler address (tcp://host:8786) or scheduler file; pip install -e .[dask]",
     )
 
+    _add_freqresp(sub)
+
     bn = sub.add_parser("bench", help="measure µs per physics step: raw MuJoCo vs plant vs closed loop")
     _add_model(bn)
     bn.add_argument("--seconds", type=_pos_float, default=2.0, help="simulated seconds per measured run")
     bn.add_argument("--json", type=Path, default=None, help="also write the numbers as JSON")
     return ap
+
+
+def _add_freqresp(sub) -> None:
+    from .freqresp import LOOPS
+
+    fq = sub.add_parser("freqresp", help="measured frequency response: low-level bandwidth or interaction impedance")
+    fq.add_argument("--loop", required=True, choices=LOOPS, help="low: x2d -> q, human detached; force: qdot_h -> F_hm")
+    fq.add_argument("--low", choices=LOW_LEVEL_NAMES, default=None, help="one low-level loop (default: all)")
+    fq.add_argument(
+        "--high", choices=HIGH_LEVEL_NAMES, default=None, help="one force loop, --loop force only (default: both)"
+    )
+    fq.add_argument("--duration", type=_pos_float, default=None, help="simulated time per loop [s] (default 51.2)")
+    fq.add_argument("--seed", type=_nonneg_int, default=0, help="seed of the multisine phases and sensor noise")
+    _add_model(fq)
+    fq.add_argument("--out", type=Path, required=True, help="output directory")
+
+
+def _freqresp(args) -> int:
+    from .freqresp import run_freqresp
+
+    payload = run_freqresp(
+        args.loop,
+        args.out,
+        low=args.low,
+        high=args.high,
+        duration_s=args.duration,
+        seed=args.seed,
+        model_path=args.model,
+        progress=lambda name: print(f"freqresp: {name} done", file=sys.stderr, flush=True),
+    )
+    for r in payload["responses"]:
+        print(r["name"], end=": ")
+        if args.loop == "low":
+            bw = r["bandwidth_rad_s"]
+            print(f"-3 dB bandwidth {'above the tones' if bw is None else f'{bw:.3g} rad/s'}", end="")
+            print(f" (paper: about {payload['paper_bandwidth_rad_s']:g}), peak {r['peak_magnitude_db']:.1f} dB", end="")
+            print(f" at {r['peak_omega_rad_s']:.3g} rad/s", end="")
+        else:
+            print(f"|F_hm/qdot_h| {r['magnitude'][0]:.3g} N*m*s/rad at {r['omega_rad_s'][0]:.3g} rad/s", end="")
+        print(f", min coherence {min(r['coherence']):.3f}; {r['status']}")
+    print(f"-> {payload['outputs']['json']}")
+    return 0 if all(r["status"] == "completed" for r in payload["responses"]) else 1
 
 
 def _sink(args):
@@ -244,6 +289,8 @@ def main(argv: list[str] | None = None) -> int:
             )
             print(res.summary())
             return res.exit_code
+        if args.command == "freqresp":
+            return _freqresp(args)
         if args.command == "bench":
             from .bench import run_bench, target_lines
             from .runner import prepare_out_dir
