@@ -18,6 +18,9 @@
   (``startup_cold_s``, a first run);
 * memory (with the start-up measurements): peak resident memory of a fresh process before
   and after a 40 s closed-loop run, and the size of its trajectory;
+* work-precision (``precision=True``, :func:`work_precision_fields`): for each physics step of
+  :data:`exo_mj.precision.STEPS_S`, the plant's error against Radau on Eq. 1, the largest change
+  of a Table 1 row against the finest step, and the closed loop's cost (:mod:`exo_mj.precision`);
 * sweep throughput: :func:`sweep_throughput`, steady-state runs/s with 1 and 2 worker
   processes, alternating pool sizes over ``sweep_repeats`` sweeps; the speed-up is the
   median of the per-repeat ratios.  The sweep always uses the embedded model
@@ -246,11 +249,15 @@ def run_bench(
     sweep_runs: int = 16,
     sweep_duration_s: float = 3.0,
     sweep_repeats: int = 7,
-) -> dict[str, float | int | str]:
+    precision: bool = False,
+    precision_duration_s: float | None = None,
+) -> dict[str, Any]:
     """Measure the plant and the loop (see the module docstring).
 
     ``startup=False`` skips the fresh-interpreter start-up timing, ``sweep_runs=0`` the sweep;
     each sweep run simulates ``sweep_duration_s`` (Set3 FARC+C3, a different human seed each).
+    ``precision=True`` adds the work-precision diagram (:func:`work_precision_fields`), its
+    Table 1 rows ``precision_duration_s`` long (None: the rows' own 40 s).
     """
     from .control import make_controller
 
@@ -341,7 +348,31 @@ def run_bench(
         out |= memory_mib()
     if sweep_runs > 0:
         out |= _sweep(sweep_runs, sweep_duration_s, sweep_repeats)
+    if precision:
+        out |= work_precision_fields(model_path, precision_duration_s)
     return out
+
+
+def work_precision_fields(
+    model_path=None, table1_duration_s: float | None = None, progress: Callable[[str], None] | None = None
+) -> dict[str, Any]:
+    """The work-precision diagram as bench fields: ``work_precision``, a list (finest step
+    first) of {dt_s, max_dp_frac_ps, max_dq_rad, table1_max_rel_change, us_per_sim_s, ...};
+    ``work_precision_selected_dt_s``, the largest step meeting the criterion of
+    :func:`exo_mj.precision.select_step`; ``work_precision_table1_floor``, the Table 1 change
+    that a 1 nrad change of the start angle causes at the finest step
+    (:func:`exo_mj.precision.table1_floor`), below which a step's change means nothing."""
+    from . import precision
+
+    res = precision.work_precision(table1_duration_s=table1_duration_s, model_path=model_path, progress=progress)
+    finest = res[0]
+    floor = precision.table1_floor(finest.dt_s, table1_duration_s, reference=finest.table1_nrms, model_path=model_path)
+    return {
+        "work_precision": [r.to_dict() for r in res],
+        "work_precision_selected_dt_s": precision.select_step(res),
+        "work_precision_table1_floor": floor,
+        "work_precision_table1_duration_s": 40.0 if table1_duration_s is None else float(table1_duration_s),
+    }
 
 
 #: The speed targets the project holds: (key, comparison, bound, what).

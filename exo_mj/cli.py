@@ -133,6 +133,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_model(bn)
     bn.add_argument("--seconds", type=_pos_float, default=2.0, help="simulated seconds per measured run")
     bn.add_argument("--json", type=Path, default=None, help="also write the numbers as JSON")
+    _add_bench_precision(bn)
     return ap
 
 
@@ -176,6 +177,37 @@ def _freqresp(args) -> int:
         print(f", min coherence {min(r['coherence']):.3f}; {r['status']}")
     print(f"-> {payload['outputs']['json']}")
     return 0 if all(r["status"] == "completed" for r in payload["responses"]) else 1
+
+
+def _add_bench_precision(bn) -> None:
+    bn.add_argument(
+        "--precision",
+        action="store_true",
+        help="also the work-precision diagram of the physics step (plant vs Radau, Table 1, cost; minutes)",
+    )
+    bn.add_argument(
+        "--precision-duration",
+        type=_pos_float,
+        default=None,
+        help="simulated time per Table 1 row of --precision [s] (default: 40)",
+    )
+    bn.add_argument("--precision-figure", type=Path, default=None, help="write the work-precision diagram (PNG) here")
+
+
+def _bench_precision(args, out: dict) -> None:
+    """Print the work-precision table of ``out`` and write its figure (--precision)."""
+    from .precision import MAX_DP_FRAC_PS, MAX_TABLE1_REL_CHANGE, StepResult, plot, table_lines
+
+    results = [StepResult(**r) for r in out["work_precision"]]
+    print("\n".join(table_lines(results)))
+    dt = out["work_precision_selected_dt_s"]
+    print(
+        f"largest step with |dP| < {MAX_DP_FRAC_PS:.0%} Ps and Table 1 rows within {MAX_TABLE1_REL_CHANGE:.1%} "
+        f"of the finest: {dt * 1e3:g} ms; Table 1 sensitivity floor (1 nrad start change): "
+        f"{out['work_precision_table1_floor']:.2%}"
+    )
+    if args.precision_figure is not None and not plot(results, args.precision_figure):
+        print("exo-mj: warning: matplotlib is not installed (pip install -e .[plots]); no figure", file=sys.stderr)
 
 
 def _sink(args):
@@ -297,12 +329,21 @@ def main(argv: list[str] | None = None) -> int:
 
             if args.json:
                 prepare_out_dir(args.json.resolve().parent)
-            out = run_bench(model_path=args.model, seconds=args.seconds)
+            out = run_bench(
+                model_path=args.model,
+                seconds=args.seconds,
+                precision=args.precision,
+                precision_duration_s=args.precision_duration,
+            )
             width = max(map(len, out))
             for k, v in out.items():
+                if k == "work_precision":
+                    continue  # a table, printed by _bench_precision
                 print(f"{k:>{width}s}: {v:.4g}" if isinstance(v, float) else f"{k:>{width}s}: {v}")
             for line in target_lines(out):
                 print(line)
+            if args.precision:
+                _bench_precision(args, out)
             if args.json:
                 args.json.write_text(json.dumps(out, indent=2, sort_keys=True))
             return 0
