@@ -206,7 +206,8 @@ def _bench_precision(args, out: dict) -> None:
         f"of the finest: {dt * 1e3:g} ms; Table 1 sensitivity floor (1 nrad start change): "
         f"{out['work_precision_table1_floor']:.2%}"
     )
-    if args.precision_figure is not None and not plot(results, args.precision_figure):
+    floor = out["work_precision_table1_floor"]
+    if args.precision_figure is not None and not plot(results, args.precision_figure, floor):
         print("exo-mj: warning: matplotlib is not installed (pip install -e .[plots]); no figure", file=sys.stderr)
 
 

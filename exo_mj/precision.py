@@ -351,29 +351,37 @@ def table_lines(results: Sequence[StepResult]) -> list[str]:
     return lines
 
 
-def plot(results: Sequence[StepResult], path: str | Path) -> bool:
+def plot(results: Sequence[StepResult], path: str | Path, table1_floor_rel: float | None = None) -> bool:
     """The work-precision diagram: errors against closed-loop cost, both logarithmic, each
-    point labelled with its step, the criterion's bounds dashed.  False without matplotlib."""
+    point labelled with its step, the criterion's bounds dashed and, if given, the Table 1
+    sensitivity floor (:func:`table1_floor`) dotted.  The finest step, the Table 1
+    reference, has no Table 1 point.  False (no file) without matplotlib."""
     try:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
+        import matplotlib.ticker
     except ImportError:
         return False
-    cost = np.array([r.us_per_sim_s for r in results]) / 1e6  # s of wall time per simulated s
     fig, ax = plt.subplots(figsize=(7.5, 5.0))
-    series = (
-        ("max |ΔP|/Ps vs Radau (Eq. 1)", [r.max_dp_frac_ps for r in results], MAX_DP_FRAC_PS, "o-"),
-        ("Table 1: max row change vs finest", [r.table1_max_rel_change for r in results], MAX_TABLE1_REL_CHANGE, "s-"),
+    cost = [r.us_per_sim_s for r in results]
+    (p_line,) = ax.loglog(cost, [r.max_dp_frac_ps for r in results], "o-", label="max |ΔP|/Ps vs Radau (Eq. 1)")
+    ax.axhline(MAX_DP_FRAC_PS, color=p_line.get_color(), ls="--", lw=0.8)
+    rest = results[1:]
+    (t_line,) = ax.loglog(
+        [r.us_per_sim_s for r in rest],
+        [r.table1_max_rel_change for r in rest],
+        "s-",
+        label=f"Table 1: largest row change vs {results[0].dt_s * 1e3:g} ms",
     )
-    for label, values, bound, style in series:
-        (line,) = ax.loglog(cost, np.maximum(values, 1e-7), style, label=label)
-        ax.axhline(bound, color=line.get_color(), ls="--", lw=0.8)
-    for r, c in zip(results, cost):
+    ax.axhline(MAX_TABLE1_REL_CHANGE, color=t_line.get_color(), ls="--", lw=0.8)
+    if table1_floor_rel is not None and table1_floor_rel > 0:
+        ax.axhline(table1_floor_rel, color=t_line.get_color(), ls=":", lw=1.0, label="Table 1: 1 nrad start change")
+    for r in results:
         ax.annotate(
             f"{r.dt_s * 1e3:g} ms",
-            (c, max(r.max_dp_frac_ps, 1e-7)),
+            (r.us_per_sim_s, r.max_dp_frac_ps),
             textcoords="offset points",
             xytext=(4, 4),
             fontsize=7,
@@ -383,8 +391,9 @@ def plot(results: Sequence[StepResult], path: str | Path) -> bool:
     if math.isfinite(chosen):
         title += f"\nlargest step meeting both: {chosen * 1e3:g} ms"
     ax.set_title(title, fontsize=10)
-    ax.set_xlabel("closed-loop cost [s of wall time per simulated s] (Set3 FARC+C3)")
+    ax.set_xlabel("closed-loop cost [µs of wall time per simulated s] (Set3 FARC+C3)")
     ax.set_ylabel("error [-]")
+    ax.xaxis.set_minor_formatter(matplotlib.ticker.NullFormatter())
     ax.grid(True, which="both", lw=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
