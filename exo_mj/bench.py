@@ -354,17 +354,26 @@ def run_bench(
 
 
 def work_precision_fields(
-    model_path=None, table1_duration_s: float | None = None, progress: Callable[[str], None] | None = None
+    model_path=None,
+    table1_duration_s: float | None = None,
+    progress: Callable[[str], None] | None = None,
+    steps_s: Sequence[float] | None = None,
 ) -> dict[str, Any]:
     """The work-precision diagram as bench fields: ``work_precision``, a list (finest step
     first) of {dt_s, max_dp_frac_ps, max_dq_rad, table1_max_rel_change, us_per_sim_s, ...};
     ``work_precision_selected_dt_s``, the largest step meeting the criterion of
     :func:`exo_mj.precision.select_step`; ``work_precision_table1_floor``, the Table 1 change
     that a 1 nrad change of the start angle causes at the finest step
-    (:func:`exo_mj.precision.table1_floor`), below which a step's change means nothing."""
+    (:func:`exo_mj.precision.table1_floor`), below which a step's change means nothing.
+    ``steps_s``: None = :data:`exo_mj.precision.STEPS_S`."""
     from . import precision
 
-    res = precision.work_precision(table1_duration_s=table1_duration_s, model_path=model_path, progress=progress)
+    res = precision.work_precision(
+        precision.STEPS_S if steps_s is None else steps_s,
+        table1_duration_s=table1_duration_s,
+        model_path=model_path,
+        progress=progress,
+    )
     finest = res[0]
     floor = precision.table1_floor(finest.dt_s, table1_duration_s, reference=finest.table1_nrms, model_path=model_path)
     return {

@@ -88,3 +88,27 @@ def test_sweep_peak_rss_reports_a_finished_sweep():
     assert r["runs"] == 3 and r["failed"] == 0
     # A Python process with numpy, scipy and mujoco loaded holds tens of MiB at least.
     assert 20 < r["parent_peak_rss_mib"] < 4096 and 20 < r["worker_peak_rss_mib"] < 4096
+
+
+def test_bench_precision_fields_and_cli_block(tmp_path, capsys):
+    """The bench's work-precision fields are JSON-ready and the CLI block prints the table,
+    the selected step and writes the figure."""
+    import argparse
+    import json
+
+    from exo_mj.bench import work_precision_fields
+    from exo_mj.cli import _bench_precision
+
+    out = work_precision_fields(table1_duration_s=0.5, steps_s=(1e-3, 5e-4))
+    out = json.loads(json.dumps(out))  # what --json writes and reads back
+    assert [p["dt_s"] for p in out["work_precision"]] == [5e-4, 1e-3]
+    assert out["work_precision_table1_floor"] >= 0.0
+    fig = tmp_path / "wp.png"
+    _bench_precision(argparse.Namespace(precision_figure=fig), out)
+    text = capsys.readouterr().out
+    assert "| 0.5 |" in text and "| 1 |" in text and "largest step with" in text
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        return
+    assert fig.stat().st_size > 10_000
