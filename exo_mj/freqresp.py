@@ -38,7 +38,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy import signal
 
 from .human import Hold, SumOfSines
 from .params import MAX_DURATION_S, ParameterError, SensorParams
@@ -119,13 +118,14 @@ class Excitation:
 
 def low_level_excitation(seed: int = 0, sample_time_s: float = 0.01) -> Excitation:
     """Reference for the low level: 0.1–20 Hz (0.6–126 rad/s, beyond the paper's 20 rad/s by a
-    factor of 6), 24 tones, 0.1 rad/s rms (Set1's cruise speed), at most 0.02 rad per tone,
+    factor of 6), 24 log-spaced tones (21 distinct bins of the 10.24 s period), 0.1 rad/s rms (Set1's cruise speed), at most 0.02 rad per tone,
     around 0.25 rad (the middle of Set1's 0 → 0.5 rad move)."""
     return Excitation(0.1, 20.0, 24, 0.1, 0.02, 0.25, seed, PERIOD_SAMPLES, sample_time_s)
 
 
 def force_loop_excitation(seed: int = 0, sample_time_s: float = 0.01) -> Excitation:
-    """Human intent for the force loop: 0.1–10 Hz, 24 tones, 0.2 rad/s rms (the Table 1
+    """Human intent for the force loop: 0.1–10 Hz, 24 log-spaced tones (20 distinct bins),
+    0.2 rad/s rms (the Table 1
     human moves at 0.15 rad/s rms), at most 0.1 rad per tone, around 0.4 rad (as Set2–4)."""
     return Excitation(0.1, 10.0, 24, 0.2, 0.1, 0.4, seed, PERIOD_SAMPLES, sample_time_s)
 
@@ -174,6 +174,8 @@ def estimate_response(
     Returns (frequencies [Hz], H, γ², number of averaged periods).  Needs at least two whole
     periods after the transient (coherence from one segment is 1 by construction).
     """
+    from scipy import signal  # imported here: the CLI imports this module to build its parser
+
     x = np.asarray(x, dtype=float)
     y = np.asarray(y, dtype=float)
     n_avg = len(x) // period_samples - transient_periods
