@@ -5,6 +5,7 @@
     exo-mj replay  --valve FILE.csv --out DIR
     exo-mj bench   [--json PATH]
     exo-mj sweep   CONFIG.toml --out DIR [--workers N] [--scheduler ADDRESS]
+    exo-mj freqresp --loop low|force [--low c1|c2|c3] [--high fdrc|farc] --out DIR
 
 Bad input ends with one line ``exo-mj: error: …`` on stderr and exit code 2; a failed
 (diverged) run exits 1 and an interrupted one 130, both after writing their partial outputs.
@@ -126,11 +127,88 @@ def build_parser() -> argparse.ArgumentParser:
         help="run on Dask: scheduler address (tcp://host:8786) or scheduler file; pip install -e .[dask]",
     )
 
+    _add_freqresp(sub)
+
     bn = sub.add_parser("bench", help="measure µs per physics step: raw MuJoCo vs plant vs closed loop")
     _add_model(bn)
     bn.add_argument("--seconds", type=_pos_float, default=2.0, help="simulated seconds per measured run")
     bn.add_argument("--json", type=Path, default=None, help="also write the numbers as JSON")
+    _add_bench_precision(bn)
     return ap
+
+
+def _add_freqresp(sub) -> None:
+    from .freqresp import LOOPS
+
+    fq = sub.add_parser("freqresp", help="measured frequency response: low-level bandwidth or interaction impedance")
+    fq.add_argument("--loop", required=True, choices=LOOPS, help="low: x2d -> q, human detached; force: qdot_h -> F_hm")
+    fq.add_argument("--low", choices=LOW_LEVEL_NAMES, default=None, help="one low-level loop (default: all)")
+    fq.add_argument(
+        "--high", choices=HIGH_LEVEL_NAMES, default=None, help="one force loop, --loop force only (default: both)"
+    )
+    fq.add_argument("--duration", type=_pos_float, default=None, help="simulated time per loop [s] (default 51.2)")
+    fq.add_argument("--seed", type=_nonneg_int, default=0, help="seed of the multisine phases and sensor noise")
+    _add_model(fq)
+    fq.add_argument("--out", type=Path, required=True, help="output directory")
+
+
+def _freqresp(args) -> int:
+    from .freqresp import run_freqresp
+
+    payload = run_freqresp(
+        args.loop,
+        args.out,
+        low=args.low,
+        high=args.high,
+        duration_s=args.duration,
+        seed=args.seed,
+        model_path=args.model,
+        progress=lambda name: print(f"freqresp: {name} done", file=sys.stderr, flush=True),
+    )
+    for r in payload["responses"]:
+        print(r["name"], end=": ")
+        if args.loop == "low":
+            bw = r["bandwidth_rad_s"]
+            print(f"-3 dB bandwidth {'above the tones' if bw is None else f'{bw:.3g} rad/s'}", end="")
+            print(f" (paper: about {payload['paper_bandwidth_rad_s']:g}), peak {r['peak_magnitude_db']:.1f} dB", end="")
+            print(f" at {r['peak_omega_rad_s']:.3g} rad/s", end="")
+        else:
+            print(f"|F_hm/qdot_h| {r['magnitude'][0]:.3g} N*m*s/rad at {r['omega_rad_s'][0]:.3g} rad/s", end="")
+        print(f", min coherence {min(r['coherence']):.3f}; {r['status']}")
+    print(f"-> {payload['outputs']['json']}")
+    return 0 if all(r["status"] == "completed" for r in payload["responses"]) else 1
+
+
+def _add_bench_precision(bn) -> None:
+    bn.add_argument(
+        "--precision",
+        action="store_true",
+        help="also the work-precision diagram of the physics step (plant vs Radau, Table 1, cost; minutes)",
+    )
+    bn.add_argument(
+        "--precision-duration",
+        type=_pos_float,
+        default=None,
+        help="simulated time per Table 1 row of --precision [s] (default: 40)",
+    )
+    bn.add_argument("--precision-figure", type=Path, default=None, help="write the work-precision diagram (PNG) here")
+
+
+def _bench_precision(args, out: dict) -> None:
+    """Print the work-precision table of ``out`` and write its figure (--precision)."""
+    from .precision import MAX_DP_FRAC_PS, MAX_TABLE1_REL_CHANGE, StepResult, plot, table_lines
+
+    results = [StepResult(**r) for r in out["work_precision"]]
+    print("\n".join(table_lines(results)))
+    dt = out["work_precision_selected_dt_s"]
+    print(
+        f"largest step with |dP| < {MAX_DP_FRAC_PS:.0%} Ps and Table 1 rows within {MAX_TABLE1_REL_CHANGE:.1%} "
+        f"of the finest: {dt * 1e3:g} ms; Table 1 sensitivity floor (1 nrad start change): "
+        f"{out['work_precision_table1_floor']:.2%}"
+    )
+    floor = out["work_precision_table1_floor"]
+    if args.precision_figure is not None and not plot(results, args.precision_figure, floor):
+        print("exo-mj: warning: matplotlib is not installed (pip install -e .[plots]); no figure", file=sys.stderr)
 
 
 def _sink(args):
@@ -244,18 +322,29 @@ def main(argv: list[str] | None = None) -> int:
             )
             print(res.summary())
             return res.exit_code
+        if args.command == "freqresp":
+            return _freqresp(args)
         if args.command == "bench":
             from .bench import run_bench, target_lines
             from .runner import prepare_out_dir
 
             if args.json:
                 prepare_out_dir(args.json.resolve().parent)
-            out = run_bench(model_path=args.model, seconds=args.seconds)
+            out = run_bench(
+                model_path=args.model,
+                seconds=args.seconds,
+                precision=args.precision,
+                precision_duration_s=args.precision_duration,
+            )
             width = max(map(len, out))
             for k, v in out.items():
+                if k == "work_precision":
+                    continue  # a table, printed by _bench_precision
                 print(f"{k:>{width}s}: {v:.4g}" if isinstance(v, float) else f"{k:>{width}s}: {v}")
             for line in target_lines(out):
                 print(line)
+            if args.precision:
+                _bench_precision(args, out)
             if args.json:
                 args.json.write_text(json.dumps(out, indent=2, sort_keys=True))
             return 0
