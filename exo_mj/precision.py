@@ -48,18 +48,21 @@ MAX_DP_FRAC_PS = 0.01
 #: Table 1 bound of the criterion: every row within this fraction of the finest step.
 MAX_TABLE1_REL_CHANGE = 0.005
 #: Open-loop valve sequence (t_start [s], u): flow one way, reversed, small openings both ways,
-#: a large opening, then closed; u = −0.4 drives chamber 2 above Ps (intensification by the
-#: area ratio against the moving load).  The same sequence as the plant's Radau test.
+#: a large opening, then closed; the reversal at 0.3 s drives chamber 2 above Ps
+#: (intensification by the area ratio against the moving load), and the knee stays inside its
+#: range (Eq. 1 has no end stops).  The same sequence as the plant's Radau test.
 VALVE_SEQUENCE: tuple[tuple[float, float], ...] = (
-    (0.0, 0.3),
-    (0.3, -0.4),
-    (0.6, 0.15),
-    (0.9, -0.05),
-    (1.2, 0.5),
+    (0.0, 0.15),
+    (0.3, -0.2),
+    (0.6, 0.075),
+    (0.9, -0.025),
+    (1.2, 0.25),
     (1.5, 0.0),
 )
 VALVE_SEQUENCE_DURATION_S = 1.8
-#: Plant edits for the comparison with Eq. 1 (what Eq. 1 leaves out).
+#: Plant edits for the comparison with Eq. 1 (what Eq. 1 leaves out).  :func:`_eq1_model` also
+#: matches the spool to the areas (kq2 = kq1·A2/A1), so that the meter-in chamber does not
+#: cavitate when gravity overruns the knee: Eq. 1 has no cavitation floor.
 EQ1_OVERRIDES = {
     "hyd_leakage_m3_s_pa": 0.0,
     "hyd_null_leakage_m3_s_pa": 0.0,
@@ -168,7 +171,9 @@ def plant_error(
     from .sim import simulate
 
     km = model_with_step(dt_s, lambda: _eq1_model(model_path))
-    res = simulate(km, _ValveSequence(), _hold(0.0), duration_s=VALVE_SEQUENCE_DURATION_S, sensors=_NOISELESS)
+    res = simulate(
+        km, _ValveSequence(), _hold(0.0), duration_s=VALVE_SEQUENCE_DURATION_S, sensors=_NOISELESS, settle_s=0.0
+    )
     if res.status != "completed":
         return math.nan, math.nan
     tr = res.trajectory
@@ -181,10 +186,13 @@ def plant_error(
 
 
 def _eq1_model(model_path: str | Path | None):
-    """The plant as Eq. 1 models it: human detached, :data:`EQ1_OVERRIDES` applied."""
+    """The plant as Eq. 1 models it: human detached, :data:`EQ1_OVERRIDES` applied, an
+    area-matched spool."""
     from .model import load_model
 
-    return load_model(model_path, interface_stiffness_nm_rad=0.0, hyd_overrides=EQ1_OVERRIDES)
+    hyd = load_model(model_path).hyd
+    matched = {"hyd_flow_gain_2": hyd.flow_gain_1 * hyd.area_2_m2 / hyd.area_1_m2}
+    return load_model(model_path, interface_stiffness_nm_rad=0.0, hyd_overrides={**EQ1_OVERRIDES, **matched})
 
 
 def _hold(q_rad: float):
