@@ -37,6 +37,18 @@ def _add_model(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", type=Path, default=None, help="MJCF file (default: the embedded models/knee_exo.xml)")
 
 
+def _add_human_model(p: argparse.ArgumentParser, default: str | None = "motion") -> None:
+    from .human import HUMAN_MODELS
+
+    p.add_argument(
+        "--human-model",
+        choices=HUMAN_MODELS,
+        default=default,
+        help="the human limb: an ideal motion source on the intent (motion, the default) or inertia and a "
+        "muscle pulling toward the intent (impedance; models/README.md, 'Human impedance')",
+    )
+
+
 def _add_rerun(p: argparse.ArgumentParser) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--rrd", type=Path, default=None, help="write the Rerun recording here (default: DIR/run.rrd)")
@@ -91,6 +103,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--nominal", type=Path, default=None, help="controller θ̂(0) from `exo-mj identify` (nominal.json)")
     run.add_argument("--out", type=Path, required=True, help="output directory")
+    _add_human_model(run)
     _add_rerun(run)
 
     t1 = sub.add_parser("table1", help="reproduce the paper's Table 1 (7 runs, in parallel)")
@@ -100,6 +113,7 @@ def build_parser() -> argparse.ArgumentParser:
     t1.add_argument("--workers", type=_pos_int, default=None, help="parallel processes (default: CPU count)")
     t1.add_argument("--nominal", type=Path, default=None, help="controller θ̂(0) from `exo-mj identify` (nominal.json)")
     t1.add_argument("--out", type=Path, required=True)
+    _add_human_model(t1)
 
     idf = sub.add_parser("identify", help="the paper's off-line identification of θ on the simulated rig")
     from . import identify
@@ -125,6 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="run on Dask: scheduler address (tcp://host:8786) or scheduler file; pip install -e .[dask]",
     )
+    _add_human_model(sw, default=None)  # None: the sweep file's [sweep] human_model (default motion)
 
     bn = sub.add_parser("bench", help="measure µs per physics step: raw MuJoCo vs plant vs closed loop")
     _add_model(bn)
@@ -174,6 +189,13 @@ def _nominal(path: Path | None):
     return load_nominal(path)
 
 
+def _sweep_human_model(cfg, human_model: str | None):
+    """The sweep with ``--human-model`` applied (None: as the sweep file says)."""
+    import dataclasses
+
+    return cfg if human_model is None else dataclasses.replace(cfg, human_model=human_model)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from .model import ModelError
@@ -193,6 +215,7 @@ def main(argv: list[str] | None = None) -> int:
                 duration_s=args.duration,
                 seed=args.seed,
                 human_kind=args.human,
+                human_model=args.human_model,
             )
             res = run_experiment(
                 cfg,
@@ -229,6 +252,7 @@ def main(argv: list[str] | None = None) -> int:
                 seed=args.seed,
                 workers=args.workers,
                 nominal=_nominal(args.nominal),
+                human_model=args.human_model,
             )
             print((Path(args.out) / "table1.md").read_text())
             return 0 if all(r["status"] == "completed" for r in table["rows"]) else 1
@@ -240,7 +264,11 @@ def main(argv: list[str] | None = None) -> int:
             from .sweep import load_sweep, run_sweep
 
             res = run_sweep(
-                load_sweep(args.config), args.out, model_path=args.model, workers=args.workers, scheduler=args.scheduler
+                _sweep_human_model(load_sweep(args.config), args.human_model),
+                args.out,
+                model_path=args.model,
+                workers=args.workers,
+                scheduler=args.scheduler,
             )
             print(res.summary())
             return res.exit_code

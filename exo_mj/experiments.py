@@ -27,7 +27,7 @@ import numpy as np
 
 from .control import make_controller
 from .control.cascade import HIGH_LEVEL, LOW_LEVEL
-from .human import Hold, PointToPoint, SmoothRandom, SumOfSines
+from .human import Hold, PointToPoint, SmoothRandom, SumOfSines, check_human_model
 from .model import KneeExoModel, load_model, load_model_shared
 from .params import MAX_DURATION_S, HydraulicParams, ParameterError, SensorParams
 
@@ -75,6 +75,7 @@ class ExperimentConfig:
     seed: int
     human: dict = field(default_factory=dict)  #: human-motion description (kind + parameters)
     human_kind: str = "smooth_random"  #: one of HUMAN_MOTIONS (Set2–Set4)
+    human_model: str = "motion"  #: one of HUMAN_MODELS: the limb as a motion source or with impedance
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -89,12 +90,15 @@ def configure(
     duration_s: float | None = None,
     seed: int = 0,
     human_kind: str = "smooth_random",
+    human_model: str = "motion",
 ) -> ExperimentConfig:
     """Fill the paper's defaults for an experiment and check the choices.
 
     Payload: Set4 mounts 1.72 kg unless ``payload_kg`` says otherwise; the other sets keep
-    the model's own payload mass unless ``payload_kg`` is given.
+    the model's own payload mass unless ``payload_kg`` is given.  ``human_model``: one of
+    HUMAN_MODELS (exo_mj.human.apply_human_model).
     """
+    check_human_model(human_model)
     if experiment not in EXPERIMENTS:
         raise ParameterError(f"unknown experiment {experiment!r}; valid: {', '.join(EXPERIMENTS)}")
     d_high, d_low, d_payload = _DEFAULTS[experiment]
@@ -122,7 +126,7 @@ def configure(
         }
     else:
         human = human_motion(seed, duration, human_kind).describe()
-    return ExperimentConfig(experiment, high, low, payload_kg, duration, int(seed), human, human_kind)
+    return ExperimentConfig(experiment, high, low, payload_kg, duration, int(seed), human, human_kind, human_model)
 
 
 #: Human intents for Set2–Set4, all at the speeds of the paper's Figs. 6 and 9 (a few tenths
@@ -211,6 +215,7 @@ def build_experiment(
         payload_kg=cfg.payload_kg,
         hyd_overrides=hyd_overrides,
         interface_stiffness_nm_rad=0.0 if set1 else interface_stiffness_nm_rad,
+        human_model=cfg.human_model,
     )
     hyd = km.hyd if nominal_hyd is None else nominal_hyd
     ts = sensors.sample_time_s

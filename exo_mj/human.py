@@ -208,3 +208,138 @@ def make_motion(kind: str, **params) -> Hold | PointToPoint | SumOfSines | Smoot
     except KeyError:
         raise ParameterError(f"unknown human motion {kind!r}; valid: {sorted(MOTIONS)}") from None
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in params.items()})
+
+
+# --------------------------------------------------------------------------- the human's limb
+#: The two human models: ``motion`` (the limb is an ideal motion source on the intent) and
+#: ``impedance`` (the limb has inertia and a muscle pulls it toward the intent).
+HUMAN_MODELS = ("motion", "impedance")
+#: Armature that turns the limb into a motion source [kg·m²]: the HMI spring's reaction
+#: (≲ 1 N·m) decelerates it by < 1e-6 rad/s², so between samples it moves at the commanded
+#: velocity and at the samples it sits on the intent.
+MOTION_SOURCE_ARMATURE_KGM2 = 1e6
+#: Actuator of the human's muscle on joint ``human_knee`` in the MJCF.
+MUSCLE_ACTUATOR = "human_muscle"
+
+
+@dataclass(frozen=True)
+class HumanImpedance:
+    """The impedance human, as the compiled model holds it.
+
+    The limb (inertia ``inertia_kgm2`` = the armature of ``human_knee``) is pulled toward the
+    intent q_h(t) by the muscle, an integrated-velocity servo (MJCF ``<intvelocity>``) whose
+    activation is the muscle's set point r::
+
+        J_h·θ̈_h = K_h·(r − θ_h) − B_h·θ̇_h + K·(q − θ_h),      ṙ = ctrl
+
+    With r = q_h + (B_h/K_h)·q̇_h and ctrl = q̇_h this is K_h·(q_h − θ_h) + B_h·(q̇_h − θ̇_h):
+    stiffness and damping about the intent.  The plant sets r and ctrl at every sample from
+    the sampled intent (q̇_h constant over the sample), so r moves on continuously between
+    samples, as the motion source does.  The limb's own weight is carried by the human
+    (gravity compensation on body ``human_limb``): the intent is the posture the person holds.
+
+    Attributes:
+        inertia_kgm2: J_h, the limb's inertia about the knee axis [kg·m²].
+        stiffness_nm_rad: K_h, the muscle's ``kp`` [N·m/rad].
+        damping_nms_rad: B_h, the muscle's ``kv`` [N·m·s/rad].
+        actuator: actuator id of the muscle.
+        act_adr: its activation address (the set point r [rad]).
+    """
+
+    inertia_kgm2: float
+    stiffness_nm_rad: float
+    damping_nms_rad: float
+    actuator: int
+    act_adr: int
+
+    @property
+    def lead_s(self) -> float:
+        """B_h/K_h [s]: the set point's lead on the intent that turns ``kv`` into damping about q̇_h."""
+        return self.damping_nms_rad / self.stiffness_nm_rad
+
+    @property
+    def natural_frequency_rad_s(self) -> float:
+        """√(K_h/J_h) [rad/s], the limb on its muscle with the interface detached."""
+        return math.sqrt(self.stiffness_nm_rad / self.inertia_kgm2)
+
+    def describe(self) -> dict:
+        return {
+            "inertia_kgm2": self.inertia_kgm2,
+            "stiffness_nm_rad": self.stiffness_nm_rad,
+            "damping_nms_rad": self.damping_nms_rad,
+            "natural_frequency_rad_s": self.natural_frequency_rad_s,
+            "damping_ratio": self.damping_nms_rad / (2.0 * math.sqrt(self.stiffness_nm_rad * self.inertia_kgm2)),
+        }
+
+
+def check_human_model(kind: str) -> str:
+    """``kind`` if it is one of HUMAN_MODELS, else a ParameterError naming the valid ones."""
+    if kind not in HUMAN_MODELS:
+        raise ParameterError(f"unknown human model {kind!r}; valid: {', '.join(HUMAN_MODELS)}")
+    return kind
+
+
+def apply_human_model(spec, kind: str) -> dict:
+    """Edit an MjSpec (before compiling) for the human model ``kind``; returns the edits to record.
+
+    ``motion``: the limb's armature becomes MOTION_SOURCE_ARMATURE_KGM2 and the muscle (if the
+    model has one) is switched off (kp = kv = 0), so the model is the motion source it was
+    before the muscle existed, bit for bit.  ``impedance``: the model's own limb armature,
+    muscle and gravity compensation of the limb; the model must have the muscle.
+    """
+    check_human_model(kind)
+    joint = spec.joint("human_knee")
+    muscle = spec.actuator(MUSCLE_ACTUATOR)
+    if joint is None:  # load_model's validation names what is missing
+        return {}
+    if kind == "motion":
+        joint.armature = MOTION_SOURCE_ARMATURE_KGM2
+        if muscle is not None:
+            gain, bias = list(muscle.gainprm), list(muscle.biasprm)
+            gain[0] = 0.0
+            bias[1] = bias[2] = 0.0
+            muscle.gainprm, muscle.biasprm = gain, bias
+        return {}
+    if muscle is None:
+        raise ParameterError(
+            f"--human-model impedance needs an actuator named {MUSCLE_ACTUATOR!r} on joint human_knee "
+            '(e.g. <intvelocity name="human_muscle" joint="human_knee" kp=… kv=… actrange=…>)'
+        )
+    body = spec.body("human_limb")
+    if body is not None:
+        body.gravcomp = 1.0
+    return {"human_model": "impedance"}
+
+
+def human_impedance(model, human_dof: int) -> HumanImpedance:
+    """Read and check the impedance human of a compiled model (see :class:`HumanImpedance`)."""
+    import mujoco
+
+    a = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_ACTUATOR, MUSCLE_ACTUATOR)
+    if a < 0:
+        raise ParameterError(f"the model has no actuator {MUSCLE_ACTUATOR!r} for the impedance human")
+    kp = float(model.actuator_gainprm[a, 0])
+    bias = model.actuator_biasprm[a]
+    jnt = int(model.actuator_trnid[a, 0])
+    ok = (
+        model.actuator_trntype[a] == mujoco.mjtTrn.mjTRN_JOINT
+        and int(model.jnt_dofadr[jnt]) == human_dof
+        and model.actuator_dyntype[a] == mujoco.mjtDyn.mjDYN_INTEGRATOR
+        and model.actuator_biastype[a] == mujoco.mjtBias.mjBIAS_AFFINE
+        and model.actuator_gear[a, 0] == 1.0
+        and bias[0] == 0.0
+        and bias[1] == -kp
+    )
+    if not ok:
+        raise ParameterError(
+            f"actuator {MUSCLE_ACTUATOR!r} must be <intvelocity joint='human_knee' kp=… kv=…> (gear 1), "
+            "an integrated set point with stiffness kp and damping kv"
+        )
+    kv = -float(bias[2])
+    inertia = float(model.dof_armature[human_dof])
+    if not (kp > 0 and kv >= 0 and inertia > 0 and math.isfinite(kp + kv + inertia)):
+        raise ParameterError(
+            f"impedance human: kp = {kp:g} N*m/rad must be > 0, kv = {kv:g} N*m*s/rad >= 0 and the "
+            f"human_knee armature {inertia:g} kg*m^2 > 0"
+        )
+    return HumanImpedance(inertia, kp, kv, int(a), int(model.actuator_actadr[a]))

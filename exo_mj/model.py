@@ -26,6 +26,7 @@ import mujoco
 import numpy as np
 
 from . import jit
+from .human import HumanImpedance, apply_human_model, human_impedance
 from .hydraulics import HydraulicPlugin, PluginIds
 from .params import HYD_NUMERIC_FIELDS, HydraulicParams, ParameterError
 from .rig import DATASHEET_NUMERIC_FIELDS, DERIVED_NUMERICS, ValveDatasheet, oil_column_mode, valve_figures
@@ -73,6 +74,8 @@ class KneeExoModel:
     edits: dict[str, Any]
     #: the valve as its data sheet gives it, when the model describes it so (``valve_*`` numerics)
     valve_sheet: ValveDatasheet | None = None
+    #: the impedance human's limb and muscle; None = the human is a motion source
+    human: HumanImpedance | None = None
 
     @property
     def knee_qpos(self) -> int:
@@ -146,6 +149,7 @@ class KneeExoModel:
         mode = oil_column_mode(self.hyd, self.mech.J_kgm2, self.mech.gravity_nm, self.mech.damping_nms, 0.0)
         out["oil_column_rad_s"] = mode.frequency_rad_s
         out["oil_column_damping_ratio"] = mode.damping_ratio
+        out["human"] = {"model": "motion"} if self.human is None else {"model": "impedance", **self.human.describe()}
         return out
 
 
@@ -277,6 +281,7 @@ def load_model(
     payload_kg: float | None = None,
     interface_stiffness_nm_rad: float | None = None,
     hyd_overrides: dict[str, float] | None = None,
+    human_model: str = "motion",
 ) -> KneeExoModel:
     """Load, optionally edit, compile and validate the knee-exoskeleton MJCF.
 
@@ -286,9 +291,10 @@ def load_model(
             identical to editing ``<body name="payload"><inertial mass=…>`` in the file.
         interface_stiffness_nm_rad: if given, the stiffness of tendon ``hmi`` (0 detaches the human).
         hyd_overrides: ``{numeric name: value}`` replacing ``<numeric>`` data (e.g. for sweeps).
+        human_model: ``"motion"`` or ``"impedance"`` (:func:`exo_mj.human.apply_human_model`).
     """
     spec, p, sha = load_spec(path)
-    edits: dict[str, Any] = {}
+    edits: dict[str, Any] = apply_human_model(spec, human_model)
     if payload_kg is not None:
         if not (isinstance(payload_kg, (int, float)) and math.isfinite(payload_kg) and payload_kg >= 0.0):
             raise ParameterError(f"payload_kg = {payload_kg!r} is invalid; it must be a finite mass >= 0 kg")
@@ -329,6 +335,7 @@ def load_model_shared(
     payload_kg: float | None = None,
     interface_stiffness_nm_rad: float | None = None,
     hyd_overrides: dict[str, float] | None = None,
+    human_model: str = "motion",
 ) -> KneeExoModel:
     """:func:`load_model`, memoised on the file's sha256 and the edits (the last 16 kept).
 
@@ -346,14 +353,21 @@ def load_model_shared(
             payload_kg=payload_kg,
             interface_stiffness_nm_rad=interface_stiffness_nm_rad,
             hyd_overrides=hyd_overrides,
+            human_model=human_model,
         )
     hyd = tuple(sorted((hyd_overrides or {}).items()))
-    return _load_shared(str(p.resolve()), sha, payload_kg, interface_stiffness_nm_rad, hyd)
+    return _load_shared(str(p.resolve()), sha, payload_kg, interface_stiffness_nm_rad, hyd, human_model)
 
 
 @functools.lru_cache(maxsize=16)
-def _load_shared(path: str, sha: str, payload_kg, stiffness, hyd: tuple) -> KneeExoModel:
-    km = load_model(path, payload_kg=payload_kg, interface_stiffness_nm_rad=stiffness, hyd_overrides=dict(hyd))
+def _load_shared(path: str, sha: str, payload_kg, stiffness, hyd: tuple, human_model: str = "motion") -> KneeExoModel:
+    km = load_model(
+        path,
+        payload_kg=payload_kg,
+        interface_stiffness_nm_rad=stiffness,
+        hyd_overrides=dict(hyd),
+        human_model=human_model,
+    )
     if km.sha256 != sha:  # the file changed between hashing and loading: do not cache it under `sha`
         raise ModelError(f"model file {path} changed while it was being loaded; try again")
     return km
@@ -438,6 +452,7 @@ def validate(model: mujoco.MjModel, path: Path, sha: str, edits: dict[str, Any])
         sensor_adr=sensor_adr,
         edits=edits,
         valve_sheet=valve_datasheet_from_model(model),
+        human=human_impedance(model, int(model.jnt_dofadr[human])) if edits.get("human_model") == "impedance" else None,
     )
 
 

@@ -17,11 +17,16 @@ command's delay line, and the initial state.  It runs at the sample time ts of t
 the step and the command that acts after it; a new plant signal is one more field of
 :class:`PlantTruth` (and so one more column of every trajectory).
 
-The human limb is prescribed: at every sample its angle is set to the intent q_h(t_k) and its
-velocity to (q_h(t_(k+1)) − q_h(t_k))/ts.  MuJoCo carries it on between samples; the HMI
-spring hardly decelerates the heavy limb, so it moves at nearly constant velocity and is
-exactly on the intent at the sampling instants.  The interaction
-torque is that of the HMI tendon, F_hm = K·(q_h − q).
+The human limb is a motion source (``km.human is None``, the default): at every sample its
+angle is set to the intent q_h(t_k) and its velocity to (q_h(t_(k+1)) − q_h(t_k))/ts.  MuJoCo
+carries it on between samples; the HMI spring hardly decelerates the heavy limb, so it moves
+at nearly constant velocity and is exactly on the intent at the sampling instants.
+
+The impedance human (``km.human``, :class:`exo_mj.human.HumanImpedance`) is not placed: its
+limb moves under its own inertia, the interface spring and the muscle, whose set point the
+plant puts at r = q_h(t_k) + (B_h/K_h)·v_k with rate v_k = (q_h(t_(k+1)) − q_h(t_k))/ts at
+every sample.  Either way the interaction torque is that of the HMI tendon,
+F_hm = K·(θ_h − q) with θ_h the limb's angle (= q_h(t_k) for the motion source).
 """
 
 from __future__ import annotations
@@ -62,8 +67,9 @@ class PlantTruth(NamedTuple):
         t_s: sampling instant t_k = k·ts [s].
         q_rad: knee angle [rad].
         qdot_rad_s: knee velocity [rad/s].
-        qh_rad: human limb angle, the intent q_h(t_k) [rad].
-        f_hm: interaction torque K·(q_h − q) about the knee [N·m].
+        qh_rad: human limb angle θ_h [rad]: the intent q_h(t_k) for the motion source, the
+            limb's own angle for the impedance human.
+        f_hm: interaction torque K·(θ_h − q) about the knee [N·m].
         p1_pa: chamber-1 absolute pressure [Pa].
         p2_pa: chamber-2 absolute pressure [Pa].
         u: valve command acting during [t_k, t_k + ts), after saturation to ±valve_limit and
@@ -167,6 +173,7 @@ class Plant:
         self._a = km.plugin_ids.act_adr
         self._cyl = km.plugin_ids.cylinder
         self._stiff = km.mech.interface_stiffness_nm_rad
+        self._muscle = km.human  # None: the human limb is a motion source
         self._prm = param_vector(km.hyd)
         self._vlim = km.hyd.valve_limit
         self._pmax = km.hyd.max_pressure_pa
@@ -239,8 +246,11 @@ class Plant:
                 raise RuntimeError("Plant.reset must be called before the first sample")
             raise IndexError(f"sample {k} is past the {self._n} samples the plant was reset for")
         qh = self._qh[k]
-        self._qpos[self._hq] = qh
-        self._qvel[self._hd] = self._qh_vel[k]
+        if self._muscle is None:
+            self._qpos[self._hq] = qh
+            self._qvel[self._hd] = self._qh_vel[k]
+        else:
+            qh = self._pull_limb(qh, self._qh_vel[k])
         q = self._qpos.item(self._kq)
         a = self._a
         p1, p2, xv = self._act[a : a + 3].tolist()
@@ -248,6 +258,14 @@ class Plant:
         f = self._stiff * (qh - q)
         self._sampled = (t, q, qh, f, p1, p2, xv)
         return self._measure(t, q, f, p1, p2)
+
+    def _pull_limb(self, qh: float, vh: float) -> float:
+        """Impedance human: aim the muscle at the intent (angle ``qh`` [rad], rate ``vh``
+        [rad/s] over this sample) and return the limb's own angle [rad]."""
+        m = self._muscle
+        self._act[m.act_adr] = qh + m.lead_s * vh
+        self._ctrl[m.actuator] = vh
+        return self._qpos.item(self._hq)
 
     def hold(self, u: float) -> None:
         """Apply the valve command ``u`` for the current sample: saturated to ±valve_limit,
@@ -269,7 +287,7 @@ class Plant:
         sampled = self._sampled
         if sampled is None:
             k = self._k
-            qh = self._qh[k]
+            qh = self._qh[k] if self._muscle is None else self._qpos.item(self._hq)
             q = self._qpos.item(self._kq)
             a = self._a
             p1, p2, xv = self._act[a : a + 3].tolist()

@@ -8,16 +8,29 @@ from pathlib import Path
 from typing import Any
 
 from .experiments import TABLE1, Table1Row, configure
+from .human import check_human_model
 from .parallel import LocalExecutor, check_workers, run_jobs
 from .record import write_result_json
 from .runner import RerunSink, prepare_out_dir, run_experiment
 
 
 def _run_row(
-    row: Table1Row, out_dir: str, model_path: str | None, duration_s: float | None, seed: int, nominal=None
+    row: Table1Row,
+    out_dir: str,
+    model_path: str | None,
+    duration_s: float | None,
+    seed: int,
+    nominal=None,
+    human_model: str = "motion",
 ) -> dict:
     cfg = configure(
-        row.experiment, high=row.high, low=row.low, payload_kg=row.payload_kg, duration_s=duration_s, seed=seed
+        row.experiment,
+        high=row.high,
+        low=row.low,
+        payload_kg=row.payload_kg,
+        duration_s=duration_s,
+        seed=seed,
+        human_model=human_model,
     )
     out = Path(out_dir)
     res = run_experiment(
@@ -76,10 +89,12 @@ def run_table1(
     seed: int = 0,
     workers: int | None = None,
     nominal: tuple[dict[str, float], dict[str, str]] | None = None,
+    human_model: str = "motion",
 ) -> dict[str, Any]:
     """Run the seven rows in parallel and write DIR/table1.md, DIR/table1.json and DIR/<row>.rrd.
 
-    ``nominal``: an identified θ̂(0) for every row's controller (see runner.run_experiment).
+    ``nominal``: an identified θ̂(0) for every row's controller (see runner.run_experiment);
+    ``human_model``: the human limb of every row (exo_mj.human.HUMAN_MODELS).
 
     On Ctrl-C (exo_mj.parallel's policy) the rows that were running stop and write their
     partial runs; table1.json (``"interrupted": true``) and table1.md list every row that
@@ -90,7 +105,8 @@ def run_table1(
     t0 = time.perf_counter()
     done: dict[str, dict] = {}
     interrupted = False
-    args = (str(out), None if model_path is None else str(model_path), duration_s, seed, nominal)
+    check_human_model(human_model)
+    args = (str(out), None if model_path is None else str(model_path), duration_s, seed, nominal, human_model)
 
     def show(key: str, r: dict) -> None:
         done[key] = r

@@ -118,12 +118,17 @@
         </body>
       </body>
 
-      <!-- The human's limb, coaxial with the knee.  Its motion q_h(t) is prescribed by the
-           simulation (human intent); the huge armature makes the interface spring's reaction on
-           it negligible (< 1e-6 rad/s^2), so between control samples it moves at the commanded
-           velocity.  It carries no mass that matters. -->
+      <!-- The human's limb, coaxial with the knee.  Two human models (models/README.md,
+           "Human impedance"):
+           * motion (default): the limb is a motion source on the intent q_h(t); the loader sets
+             its armature to 1e6 kg*m^2 and switches the muscle off, so the interface spring's
+             reaction on it is negligible (< 1e-6 rad/s^2);
+           * impedance: the limb has the inertia of the person's hand and arm, J_h = armature
+             below = 1.0 kg effective hand mass at the 0.3 m lever arm of the force sensor
+             (1.0*0.3^2), and actuator human_muscle pulls it toward the intent.
+           The body's own mass does not matter (its weight is carried by the human). -->
       <body name="human_limb">
-        <joint name="human_knee" type="hinge" axis="0 1 0" armature="1e6"/>
+        <joint name="human_knee" type="hinge" axis="0 1 0" armature="0.09"/>
         <inertial pos="0 0 -0.3" mass="0.01" diaginertia="1e-5 1e-5 1e-5"/>
         <geom name="human_shank" class="visual" type="capsule" fromto="0 -0.09 -0.05 0 -0.09 -0.42" size="0.05"
               rgba="0.93 0.76 0.62 0.45"/>
@@ -151,6 +156,12 @@
     <!-- The paper's smooth Coulomb friction -A*S(qdot), applied by the same plugin. -->
     <general name="knee_friction" joint="knee" biastype="user" gaintype="fixed" gainprm="0"
              ctrlrange="0 0"/>
+    <!-- The human's muscle (used by the impedance human only): an integrated set point r
+         (act, rad; ctrl = its rate) with torque kp*(r - q_h) - kv*qdot_h on the limb.  The plant
+         leads r by kv/kp*qdot_intent, so this is stiffness K_h = kp about the intent and damping
+         B_h = kv about its velocity.  Postural hand/arm impedance at the handle, 300 N/m and
+         10 N*s/m (models/README.md), at the 0.3 m lever arm: kp = 300*0.3^2, kv = 10*0.3^2. -->
+    <intvelocity name="human_muscle" joint="human_knee" kp="27" kv="0.9" actrange="-10 10"/>
   </actuator>
 
   <sensor>

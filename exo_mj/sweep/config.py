@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 
 from ..experiments import EXPERIMENTS, SET1_ABSENT, configure
+from ..human import HUMAN_MODELS
 from ..params import ParameterError
 from .names import (
     RUN_PARAMS,
@@ -32,7 +33,7 @@ from .names import (
     plant_names,
 )
 
-_SWEEP_KEYS = ("experiment", "duration_s", "mode", "samples", "seed", "nominal", "save_runs")
+_SWEEP_KEYS = ("experiment", "duration_s", "mode", "samples", "seed", "nominal", "save_runs", "human_model")
 _SECTIONS = ("sweep", "grid", "random", "fixed")
 _NOMINAL = ("baseline", "plant")
 
@@ -57,10 +58,13 @@ class RunSpec:
     gains: Mapping[str, Any] = field(default_factory=dict)  #: controller overrides by field name
     nominal: str = "baseline"  #: the controller's NominalModel from the "baseline" model or the edited "plant"
     model_sha256: str = ""
+    human_model: str = "motion"  #: exo_mj.human.HUMAN_MODELS
 
     def params(self) -> dict[str, Any]:
         """The run's parameters as one flat dict, the one its id hashes: the run's own, then
-        the plant and controller names sorted, then ``nominal`` and ``model_sha256``."""
+        the plant and controller names sorted, then ``nominal`` and ``model_sha256`` (and
+        ``human_model`` unless it is the default "motion", so that existing run ids stay)."""
+        human = {} if self.human_model == "motion" else {"human_model": self.human_model}
         return {
             "experiment": self.experiment,
             "duration_s": self.duration_s,
@@ -71,6 +75,7 @@ class RunSpec:
             **dict(sorted({**self.plant, **self.gains}.items())),
             "nominal": self.nominal,
             "model_sha256": self.model_sha256,
+            **human,
         }
 
     @functools.cached_property
@@ -112,6 +117,7 @@ class SweepConfig:
     seed: int = 0  #: random-mode sampler seed
     nominal: str = "baseline"  #: the controller's NominalModel from the "baseline" model or the edited "plant"
     save_runs: bool = False  #: also write DIR/runs/<run_id>/{result.json,timeseries.csv,run.rrd}
+    human_model: str = "motion"  #: exo_mj.human.HUMAN_MODELS, for every run
     fixed: Mapping[str, Any] = field(default_factory=dict)
     grid: Mapping[str, tuple] = field(default_factory=dict)
     random: Mapping[str, Dist] = field(default_factory=dict)
@@ -124,7 +130,8 @@ class SweepConfig:
 
     def extra_names(self) -> list[str]:
         """Plant and controller names the sweep sets (the results.csv columns beyond the run's own)."""
-        return sorted((set(self.fixed) | set(self.grid) | set(self.random)) - set(RUN_PARAMS))
+        human = {"human_model"} if self.human_model != "motion" else set()
+        return sorted((set(self.fixed) | set(self.grid) | set(self.random) | human) - set(RUN_PARAMS))
 
     def runs(self, model_sha256: str) -> list[RunSpec]:
         """Every run, in submission order (duplicates merged).
@@ -160,6 +167,7 @@ class SweepConfig:
                 gains={n: v for n, v in sorted(run.items()) if not is_plant_name(n)},
                 nominal=self.nominal,
                 model_sha256=model_sha256,
+                human_model=self.human_model,
             )
             out.setdefault(spec.run_id, spec)
         return list(out.values())
@@ -226,6 +234,9 @@ def parse_sweep(doc: Mapping[str, Any], *, source: str = "<sweep>") -> SweepConf
     nominal = sw.get("nominal", "baseline")
     if nominal not in _NOMINAL:
         raise ParameterError(f"{source}: [sweep] nominal = {nominal!r}; valid: {', '.join(_NOMINAL)}")
+    human_model = sw.get("human_model", "motion")
+    if human_model not in HUMAN_MODELS:
+        raise ParameterError(f"{source}: [sweep] human_model = {human_model!r}; valid: {', '.join(HUMAN_MODELS)}")
     save_runs = sw.get("save_runs", False)
     if not isinstance(save_runs, bool):
         raise ParameterError(f"{source}: [sweep] save_runs must be true or false, got {save_runs!r}")
@@ -326,6 +337,7 @@ def parse_sweep(doc: Mapping[str, Any], *, source: str = "<sweep>") -> SweepConf
         seed=seed,
         nominal=nominal,
         save_runs=save_runs,
+        human_model=human_model,
         fixed=fixed,
         grid=grid,
         random=random,

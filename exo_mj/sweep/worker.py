@@ -53,6 +53,7 @@ def simulate_run(spec: RunSpec, model_path: str | Path | None = None, *, record_
         payload_kg=payload,
         duration_s=spec.duration_s,
         seed=spec.human_seed,
+        human_model=spec.human_model,
     )
     base = load_model_shared(model_path)
     if scale is not None:
