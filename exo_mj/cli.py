@@ -114,6 +114,13 @@ def build_parser() -> argparse.ArgumentParser:
     t1.add_argument("--nominal", type=Path, default=None, help="controller θ̂(0) from `exo-mj identify` (nominal.json)")
     t1.add_argument("--out", type=Path, required=True)
     _add_human_model(t1)
+    t1.add_argument(
+        "--seeds",
+        type=_pos_int,
+        default=1,
+        help="run every row over N human-motion seeds (--seed … --seed+N-1), paired; adds each row's mean, sd "
+        "and ratio to FDRC+C1 with a 95%% interval (default 1: the single-seed table)",
+    )
 
     idf = sub.add_parser("identify", help="the paper's off-line identification of θ on the simulated rig")
     from . import identify
@@ -253,6 +260,7 @@ def main(argv: list[str] | None = None) -> int:
                 workers=args.workers,
                 nominal=_nominal(args.nominal),
                 human_model=args.human_model,
+                seeds=args.seeds,
             )
             print((Path(args.out) / "table1.md").read_text())
             return 0 if all(r["status"] == "completed" for r in table["rows"]) else 1
