@@ -5,6 +5,7 @@
     exo-mj replay  --valve FILE.csv --out DIR
     exo-mj bench   [--json PATH]
     exo-mj sweep   CONFIG.toml --out DIR [--workers N] [--scheduler ADDRESS]
+    exo-mj claims  [--runs N] [--duration S] [--workers K | --scheduler ADDRESS] --out DIR
 
 Bad input ends with one line ``exo-mj: error: …`` on stderr and exit code 2; a failed
 (diverged) run exits 1 and an interrupted one 130, both after writing their partial outputs.
@@ -148,11 +149,69 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_human_model(sw, default=None)  # None: the sweep file's [sweep] human_model (default motion)
 
+    _add_claims_parser(sub)
+
     bn = sub.add_parser("bench", help="measure µs per physics step: raw MuJoCo vs plant vs closed loop")
     _add_model(bn)
     bn.add_argument("--seconds", type=_pos_float, default=2.0, help="simulated seconds per measured run")
     bn.add_argument("--json", type=Path, default=None, help="also write the numbers as JSON")
     return ap
+
+
+def _range(text: str) -> tuple[str, tuple[float, float]]:
+    """NAME=LO:HI for `claims --range`."""
+    name, sep, rest = text.partition("=")
+    lo, sep2, hi = rest.partition(":")
+    try:
+        if not (sep and sep2 and name):
+            raise ValueError
+        return name.strip(), (float(lo), float(hi))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not NAME=LO:HI") from None
+
+
+def _add_claims_parser(sub) -> None:
+    cl = sub.add_parser(
+        "claims", help="each claim of the paper as a predicate over Latin-hypercube samples of plausible plants"
+    )
+    _add_model(cl)
+    cl.add_argument("--runs", type=_pos_int, default=32, help="number of plant/human samples (default 32)")
+    cl.add_argument("--duration", type=_pos_float, default=20.0, help="simulated time per run [s] (default 20)")
+    cl.add_argument("--seed", type=_nonneg_int, default=0, help="seed of the Latin hypercube (default 0)")
+    cl.add_argument(
+        "--claims", default=None, metavar="ID[,ID...]", help="only these claims (default: all; see docs/claims.md)"
+    )
+    cl.add_argument(
+        "--range",
+        type=_range,
+        action="append",
+        default=[],
+        metavar="NAME=LO:HI",
+        help="replace a sampled quantity's range, e.g. bulk_modulus_pa=6e8:1e9 (repeatable)",
+    )
+    g = cl.add_mutually_exclusive_group()
+    g.add_argument("--workers", type=_pos_int, default=None, help="local processes (default: CPU count)")
+    g.add_argument("--scheduler", metavar="ADDRESS", default=None, help="Dask scheduler address or file")
+    cl.add_argument("--out", type=Path, required=True, help="output directory; run again to resume")
+
+
+def _run_claims(args) -> int:
+    from .claims import run_claims
+
+    ids = None if args.claims is None else [c.strip() for c in args.claims.split(",")]
+    res = run_claims(
+        args.out,
+        runs=args.runs,
+        duration_s=args.duration,
+        seed=args.seed,
+        claim_ids=ids,
+        ranges=dict(args.range),
+        model_path=args.model,
+        workers=args.workers,
+        scheduler=args.scheduler,
+    )
+    print((Path(args.out) / "claims.md").read_text())
+    return 0 if res["complete"] else 1
 
 
 def _sink(args):
@@ -280,6 +339,8 @@ def main(argv: list[str] | None = None) -> int:
             )
             print(res.summary())
             return res.exit_code
+        if args.command == "claims":
+            return _run_claims(args)
         if args.command == "bench":
             from .bench import run_bench, target_lines
             from .runner import prepare_out_dir
