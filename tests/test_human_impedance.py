@@ -144,3 +144,21 @@ def test_sweep_human_model_keeps_motion_run_ids():
     assert "human_model" in imp_cfg.extra_names()
     with pytest.raises(ParameterError, match="human_model"):
         parse_sweep({**doc, "sweep": {**doc["sweep"], "human_model": "spring"}})
+
+
+def test_sweep_impedance_run_equals_exo_mj_run(tmp_path):
+    """A sweep run with human_model = "impedance" (as `sweep --human-model impedance` sets it)
+    is exactly `exo-mj run --human-model impedance` with the same settings."""
+    from exo_mj.cli import _sweep_human_model
+    from exo_mj.runner import RerunSink, run_experiment
+    from exo_mj.sweep.worker import run_one
+
+    cfg = _sweep_human_model(parse_sweep({"sweep": {"experiment": "set3", "duration_s": 0.5}}), "impedance")
+    (spec,) = cfg.runs(load_model().sha256)
+    row = run_one(spec)
+    ref = run_experiment(
+        configure("set3", duration_s=0.5, human_model="impedance"), out_dir=tmp_path, sink=RerunSink(enabled=False)
+    )
+    assert row["status"] == "completed", row["error"]
+    assert row["f_hm_nrms"] == ref["metrics"]["f_hm_nrms"] and row["f_hm_rms"] == ref["metrics"]["f_hm_rms"]
+    assert _sweep_human_model(cfg, None) is cfg

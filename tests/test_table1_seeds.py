@@ -96,3 +96,16 @@ def test_table1_bad_seeds_is_one_line_exit_2(tmp_path, capsys, argv):
     assert exc.value.code == 2
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "--seeds" in err[0]
+
+
+def test_table1_row_takes_the_human_model(tmp_path):
+    """A Table 1 row run with the impedance human records it in its result.json; an unknown
+    human model stops run_table1 before any run."""
+    from exo_mj.params import ParameterError
+    from exo_mj.table1 import _run_row, run_table1
+
+    r = _run_row(TABLE1[3], str(tmp_path), None, 0.5, 0, None, "impedance", True)
+    assert r["status"] == "completed"
+    assert json.loads((tmp_path / TABLE1[3].key / "result.json").read_text())["config"]["human_model"] == "impedance"
+    with pytest.raises(ParameterError, match="human model"):
+        run_table1(tmp_path / "bad", human_model="spring")
