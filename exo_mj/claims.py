@@ -566,6 +566,15 @@ def write_figure(path: Path, results: Sequence[Mapping[str, Any]], samples, rows
     hi = np.array([r["ci95"][1] for r in results], dtype=float)
     ax.barh(ys, np.nan_to_num(frac), color="#4c72b0")
     ax.errorbar(np.nan_to_num(frac), ys, xerr=[np.nan_to_num(frac - lo), np.nan_to_num(hi - frac)], fmt="none", c="k")
+    for y, r in zip(ys, results):
+        ax.text(
+            1.01,
+            y,
+            f"n = {r['n_runs']}, flagged {r['n_flagged']}",
+            va="center",
+            fontsize=8,
+            transform=ax.get_yaxis_transform(),
+        )
     ax.set_yticks(ys, [r["id"] for r in results])
     ax.set_xlim(0, 1)
     ax.invert_yaxis()
@@ -575,6 +584,8 @@ def write_figure(path: Path, results: Sequence[Mapping[str, Any]], samples, rows
         a = fig.add_subplot(nrows, cols, cols + 1 + i)
         if not r["drivers"]:
             a.set_title(r["id"], fontsize=9)
+            a.text(0.5, 0.5, "too few unflagged samples", ha="center", va="center", transform=a.transAxes)
+            a.set_axis_off()
             continue
         p = r["drivers"][0]["parameter"]
         xs, ms = [], []
