@@ -162,3 +162,16 @@ def test_sweep_impedance_run_equals_exo_mj_run(tmp_path):
     assert row["status"] == "completed", row["error"]
     assert row["f_hm_nrms"] == ref["metrics"]["f_hm_nrms"] and row["f_hm_rms"] == ref["metrics"]["f_hm_rms"]
     assert _sweep_human_model(cfg, None) is cfg
+
+
+def test_impedance_human_is_the_same_on_both_plugins():
+    """The muscle is a built-in MuJoCo actuator beside the hydraulic plugin: the native and the
+    Python plugin give the same impedance-human run, bit for bit."""
+    cfg = configure("set3", duration_s=0.3, human_model="impedance")
+    runs = []
+    for native in (True, False):
+        km, ctrl, human = build_experiment(cfg)
+        res = simulate(km, ctrl, human, duration_s=0.3, record_poses=False, native_plugin=native)
+        runs.append(res.trajectory)
+    for col in runs[0].columns:
+        np.testing.assert_array_equal(runs[0][col], runs[1][col], err_msg=col)
