@@ -6,6 +6,7 @@
     exo-mj bench   [--json PATH]
     exo-mj sweep   CONFIG.toml --out DIR [--workers N] [--scheduler ADDRESS]
     exo-mj freqresp --loop low|force [--low c1|c2|c3] [--high fdrc|farc] --out DIR
+    exo-mj claims  [--runs N] [--duration S] [--workers K | --scheduler ADDRESS] --out DIR
 
 Bad input ends with one line ``exo-mj: error: …`` on stderr and exit code 2; a failed
 (diverged) run exits 1 and an interrupted one 130, both after writing their partial outputs.
@@ -36,6 +37,18 @@ class _Parser(argparse.ArgumentParser):
 
 def _add_model(p: argparse.ArgumentParser) -> None:
     p.add_argument("--model", type=Path, default=None, help="MJCF file (default: the embedded models/knee_exo.xml)")
+
+
+def _add_human_model(p: argparse.ArgumentParser, default: str | None = "motion") -> None:
+    from .human import HUMAN_MODELS
+
+    p.add_argument(
+        "--human-model",
+        choices=HUMAN_MODELS,
+        default=default,
+        help="the human limb: an ideal motion source on the intent (motion, the default) or inertia and a "
+        "muscle pulling toward the intent (impedance; models/README.md, 'Human impedance')",
+    )
 
 
 def _add_rerun(p: argparse.ArgumentParser) -> None:
@@ -92,6 +105,7 @@ def build_parser() -> argparse.ArgumentParser:
     )
     run.add_argument("--nominal", type=Path, default=None, help="controller θ̂(0) from `exo-mj identify` (nominal.json)")
     run.add_argument("--out", type=Path, required=True, help="output directory")
+    _add_human_model(run)
     _add_rerun(run)
 
     t1 = sub.add_parser("table1", help="reproduce the paper's Table 1 (7 runs, in parallel)")
@@ -101,6 +115,14 @@ def build_parser() -> argparse.ArgumentParser:
     t1.add_argument("--workers", type=_pos_int, default=None, help="parallel processes (default: CPU count)")
     t1.add_argument("--nominal", type=Path, default=None, help="controller θ̂(0) from `exo-mj identify` (nominal.json)")
     t1.add_argument("--out", type=Path, required=True)
+    _add_human_model(t1)
+    t1.add_argument(
+        "--seeds",
+        type=_pos_int,
+        default=1,
+        help="run every row over N human-motion seeds (--seed … --seed+N-1), paired; adds each row's mean, sd "
+        "and ratio to FDRC+C1 with a 95%% interval (default 1: the single-seed table)",
+    )
 
     idf = sub.add_parser("identify", help="the paper's off-line identification of θ on the simulated rig")
     from . import identify
@@ -126,6 +148,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="run on Dask: scheduler address (tcp://host:8786) or scheduler file; pip install -e .[dask]",
     )
+    _add_human_model(sw, default=None)  # None: the sweep file's [sweep] human_model (default motion)
+
+    _add_claims_parser(sub)
 
     _add_freqresp(sub)
 
@@ -211,6 +236,62 @@ def _bench_precision(args, out: dict) -> None:
         print("exo-mj: warning: matplotlib is not installed (pip install -e .[plots]); no figure", file=sys.stderr)
 
 
+def _range(text: str) -> tuple[str, tuple[float, float]]:
+    """NAME=LO:HI for `claims --range`."""
+    name, sep, rest = text.partition("=")
+    lo, sep2, hi = rest.partition(":")
+    try:
+        if not (sep and sep2 and name):
+            raise ValueError
+        return name.strip(), (float(lo), float(hi))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not NAME=LO:HI") from None
+
+
+def _add_claims_parser(sub) -> None:
+    cl = sub.add_parser(
+        "claims", help="each claim of the paper as a predicate over Latin-hypercube samples of plausible plants"
+    )
+    _add_model(cl)
+    cl.add_argument("--runs", type=_pos_int, default=32, help="number of plant/human samples (default 32)")
+    cl.add_argument("--duration", type=_pos_float, default=20.0, help="simulated time per run [s] (default 20)")
+    cl.add_argument("--seed", type=_nonneg_int, default=0, help="seed of the Latin hypercube (default 0)")
+    cl.add_argument(
+        "--claims", default=None, metavar="ID[,ID...]", help="only these claims (default: all; see docs/claims.md)"
+    )
+    cl.add_argument(
+        "--range",
+        type=_range,
+        action="append",
+        default=[],
+        metavar="NAME=LO:HI",
+        help="replace a sampled quantity's range, e.g. bulk_modulus_pa=6e8:1e9 (repeatable)",
+    )
+    g = cl.add_mutually_exclusive_group()
+    g.add_argument("--workers", type=_pos_int, default=None, help="local processes (default: CPU count)")
+    g.add_argument("--scheduler", metavar="ADDRESS", default=None, help="Dask scheduler address or file")
+    cl.add_argument("--out", type=Path, required=True, help="output directory; run again to resume")
+
+
+def _run_claims(args) -> int:
+    from .claims import run_claims
+
+    ids = None if args.claims is None else [c.strip() for c in args.claims.split(",")]
+    res = run_claims(
+        args.out,
+        runs=args.runs,
+        duration_s=args.duration,
+        seed=args.seed,
+        claim_ids=ids,
+        ranges=dict(args.range),
+        model_path=args.model,
+        workers=args.workers,
+        scheduler=args.scheduler,
+    )
+    print((Path(args.out) / "claims.md").read_text())
+    return 0 if res["complete"] else 1
+
+
 def _sink(args):
     from .runner import RerunSink
 
@@ -252,6 +333,13 @@ def _nominal(path: Path | None):
     return load_nominal(path)
 
 
+def _sweep_human_model(cfg, human_model: str | None):
+    """The sweep with ``--human-model`` applied (None: as the sweep file says)."""
+    import dataclasses
+
+    return cfg if human_model is None else dataclasses.replace(cfg, human_model=human_model)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     from .model import ModelError
@@ -271,6 +359,7 @@ def main(argv: list[str] | None = None) -> int:
                 duration_s=args.duration,
                 seed=args.seed,
                 human_kind=args.human,
+                human_model=args.human_model,
             )
             res = run_experiment(
                 cfg,
@@ -307,6 +396,8 @@ def main(argv: list[str] | None = None) -> int:
                 seed=args.seed,
                 workers=args.workers,
                 nominal=_nominal(args.nominal),
+                human_model=args.human_model,
+                seeds=args.seeds,
             )
             print((Path(args.out) / "table1.md").read_text())
             return 0 if all(r["status"] == "completed" for r in table["rows"]) else 1
@@ -318,12 +409,18 @@ def main(argv: list[str] | None = None) -> int:
             from .sweep import load_sweep, run_sweep
 
             res = run_sweep(
-                load_sweep(args.config), args.out, model_path=args.model, workers=args.workers, scheduler=args.scheduler
+                _sweep_human_model(load_sweep(args.config), args.human_model),
+                args.out,
+                model_path=args.model,
+                workers=args.workers,
+                scheduler=args.scheduler,
             )
             print(res.summary())
             return res.exit_code
         if args.command == "freqresp":
             return _freqresp(args)
+        if args.command == "claims":
+            return _run_claims(args)
         if args.command == "bench":
             from .bench import run_bench, target_lines
             from .runner import prepare_out_dir
