@@ -10,8 +10,8 @@
   forward (-x), i.e. knee extension on a seated rig whose thigh points from the knee to +x.
 
   What a user may edit (see models/README.md): the payload body (mass, position, inertia), the
-  HMI tendon stiffness, the shank inertial, joint damping/range, every <numeric> below, and the
-  keyframe.  Names used by code must not change: bodies thigh, shank, payload, human_limb; joints
+  HMI tendon stiffness, the shank inertial, joint damping/range, every <numeric> below (the
+  valve as its data sheet gives it: valve_*), and the keyframe.  Names used by code must not change: bodies thigh, shank, payload, human_limb; joints
   knee, human_knee; tendon hmi; actuators cylinder, knee_friction; sites cyl_base, cyl_rod;
   sensors knee_q, knee_qdot, human_q, hmi_deflection, cylinder_torque.
 -->
@@ -86,7 +86,9 @@
          stopped as diverged. Intensification can legitimately reach A1/A2*Ps = 12.8 MPa. -->
     <numeric name="hyd_max_pressure_pa" data="3.5e7"/>
     <!-- Coulomb friction A of the paper's A*S(qdot), S = (2/pi)*atan(900*qdot).
-         A = 0.164/3.4 N*m from the paper's off-line estimate theta6/theta3. -->
+         A = 0.164/3.4 N*m from the paper's off-line estimate theta6/theta3, the only figure
+         measured on the rig; a PTFE-sealed cylinder of this size is estimated at ~25 N
+         (1.25 N*m), 26 times more (models/README.md "Cylinder"). -->
     <numeric name="knee_coulomb_nm" data="0.048235294117647064"/>
     <numeric name="knee_coulomb_slope_s_rad" data="900"/>
   </custom>
