@@ -11,12 +11,16 @@ How the callbacks reach their data
     in ``python/mujoco/callbacks.cc`` tests ``isinstance(h, ctypes._CFuncPtr)`` and installs
     its address without a Python trampoline); a numba cfunc's ``.ctypes`` is one.  The
     callback signature is ``mjtNum (*)(const mjModel*, const mjData*, int)``.  The callbacks
-    read their state from one process-wide context block (two numpy arrays, below) that the
-    plugin fills on ``__enter__``: the parameter vector, dt, the torque handed from act_dyn to
-    act_bias, the address of the bound ``mjData`` (``MjData._address``) and the addresses of
-    the elements of ``act``, ``act_dot``, ``qpos``, ``qvel`` and ``ctrl`` they use.  A callback
-    for any other ``mjData`` touches nothing and is counted, like the Python plugin.  The
-    compiled code finds the block through two named external symbols that are bound to the
+    read their state from one process-wide context table (two numpy arrays, below) with one
+    slot per bound ``mjData``, which its plugin fills on ``__enter__`` and clears on
+    ``__exit__``: the parameter vector of its model, dt, the torque handed from act_dyn to
+    act_bias, the address of the ``mjData`` (``MjData._address``) and the addresses of the
+    elements of ``act``, ``act_dot``, ``qpos``, ``qvel`` and ``ctrl`` they use.  A callback
+    finds the slot of its ``d`` by address (the slot of the previous callback first, so one
+    comparison when a single data is stepped); one for an ``mjData`` without a slot touches
+    nothing and is counted, like the Python plugin.  Nothing else is shared, so any number of
+    ``mjData`` (up to :data:`N_SLOTS`), of any models, step side by side, each bit for bit as
+    alone.  The compiled code finds the table through two named external symbols that are bound to the
     arrays' addresses with ``llvmlite.binding.add_symbol`` at import, so the machine code holds
     no addresses and can be cached on disk.
 
@@ -37,7 +41,7 @@ falls back to the Python plugin without it.
 from __future__ import annotations
 
 import functools
-from typing import NamedTuple
+from typing import ClassVar, NamedTuple
 
 import llvmlite.binding as llvm
 import mujoco
@@ -64,8 +68,16 @@ compiled: dict[str, numba.core.registry.CPUDispatcher] = {
 }
 
 # -- the context block -------------------------------------------------------------------------
-# Integer part: addresses and ids.
-C_DATA = 0  #: address of the bound mjData (0 = none)
+# One slot per bound mjData, in two process-wide arrays; a header in front of the integer one.
+N_SLOTS = 1024  #: how many mjData the native plugins can serve at the same time
+# Header (integers).
+H_USED = 0  #: slots [0, H_USED) may be in use (one past the highest slot ever bound, lowered on unbind)
+H_LAST = 1  #: the slot the last callback found (tried first: act_bias follows act_dyn on the same data)
+H_FOREIGN = 2  #: callbacks for an mjData no slot is bound to, since import (never reset)
+H_DIGEST = 3  #: SOURCE_DIGEST of the callbacks the table was filled for
+N_HEADER = 4
+# Integer part of a slot: addresses and ids.
+C_DATA = 0  #: address of the bound mjData (0 = free slot)
 C_ACT = 1  #: &d->act[act_adr]          ([P1, P2, x_v])
 C_ACT_DOT = 2  #: &d->act_dot[act_adr]
 C_QPOS = 3  #: &d->qpos[knee qpos]
@@ -73,16 +85,14 @@ C_QVEL = 4  #: &d->qvel[knee dof]
 C_CTRL = 5  #: &d->ctrl[cylinder]
 C_CYLINDER = 6  #: actuator id of the cylinder
 C_FRICTION = 7  #: actuator id of the friction term
-C_FOREIGN = 8  #: callbacks refused because they came for another mjData
-C_DIGEST = 9  #: SOURCE_DIGEST of the callbacks the block was filled for
-N_CTX_INT = 10
-# Float part: the parameter vector (hydraulics.I_* indices), then:
+N_CTX_INT = 8
+# Float part of a slot: the parameter vector (hydraulics.I_* indices), then:
 F_DT = hy.N_PARAMS  #: physics time step [s]
 F_TAU = hy.N_PARAMS + 1  #: τ_cyl(P⁺) [N·m], written by act_dyn, returned by act_bias
 N_CTX_FLOAT = hy.N_PARAMS + 2
 
-_CTX_INT = np.zeros(N_CTX_INT, dtype=np.int64)
-_CTX_FLOAT = np.zeros(N_CTX_FLOAT, dtype=np.float64)
+_CTX_INT = np.zeros(N_HEADER + N_SLOTS * N_CTX_INT, dtype=np.int64)
+_CTX_FLOAT = np.zeros(N_SLOTS * N_CTX_FLOAT, dtype=np.float64)
 _SYM_INT = "exo_mj_fastpath_ctx_int"
 _SYM_FLOAT = "exo_mj_fastpath_ctx_float"
 llvm.add_symbol(_SYM_INT, _CTX_INT.ctypes.data)
@@ -150,22 +160,39 @@ class Callbacks(NamedTuple):
     act_bias: numba.core.ccallback.CFunc
 
 
+def _find_slot(ci, addr: int) -> int:
+    """The slot bound to the mjData at ``addr``, or −1: the last slot found first, then a scan."""
+    last = ci[H_LAST]
+    if ci[N_HEADER + last * N_CTX_INT + C_DATA] == addr:
+        return last
+    for s in range(ci[H_USED]):
+        if ci[N_HEADER + s * N_CTX_INT + C_DATA] == addr:
+            ci[H_LAST] = s
+            return s
+    return -1
+
+
+register_jitable((_find_slot,))
+
+
 def _make_callbacks(source_digest: int) -> Callbacks:
     def act_dyn(m, d, act_id):
         """HydraulicPlugin._act_dyn: act_dot of [P1, P2, x_v] from the implicit step, stash τ(P⁺)."""
-        ci = carray(_ctx_int(), (N_CTX_INT,))
-        if act_id != ci[C_CYLINDER]:
+        ci = carray(_ctx_int(), (N_HEADER + N_SLOTS * N_CTX_INT,))
+        s = _find_slot(ci, _address(d))
+        if s < 0 or ci[H_DIGEST] != source_digest:
+            ci[H_FOREIGN] += 1
             return 0.0
-        if _address(d) != ci[C_DATA] or ci[C_DIGEST] != source_digest:
-            ci[C_FOREIGN] += 1
+        si = N_HEADER + s * N_CTX_INT
+        if act_id != ci[si + C_CYLINDER]:
             return 0.0
-        cf = carray(_ctx_float(), (N_CTX_FLOAT,))
-        act = carray(_f64_at(ci[C_ACT]), (3,))
-        act_dot = carray(_f64_at(ci[C_ACT_DOT]), (3,))
+        cf = carray(_ctx_float(), (N_SLOTS * N_CTX_FLOAT,))[s * N_CTX_FLOAT : (s + 1) * N_CTX_FLOAT]
+        act = carray(_f64_at(ci[si + C_ACT]), (3,))
+        act_dot = carray(_f64_at(ci[si + C_ACT_DOT]), (3,))
         r1, r2, rv, tau = hy.actuator_update_kernel(
-            _f64_at(ci[C_QPOS])[0],
-            _f64_at(ci[C_QVEL])[0],
-            _f64_at(ci[C_CTRL])[0],
+            _f64_at(ci[si + C_QPOS])[0],
+            _f64_at(ci[si + C_QVEL])[0],
+            _f64_at(ci[si + C_CTRL])[0],
             act[0],
             act[1],
             act[2],
@@ -180,15 +207,17 @@ def _make_callbacks(source_digest: int) -> Callbacks:
 
     def act_bias(m, d, act_id):
         """HydraulicPlugin._act_bias: τ_cyl(P⁺) for the cylinder, Coulomb friction for its actuator."""
-        ci = carray(_ctx_int(), (N_CTX_INT,))
-        if _address(d) != ci[C_DATA] or ci[C_DIGEST] != source_digest:
-            ci[C_FOREIGN] += 1
+        ci = carray(_ctx_int(), (N_HEADER + N_SLOTS * N_CTX_INT,))
+        s = _find_slot(ci, _address(d))
+        if s < 0 or ci[H_DIGEST] != source_digest:
+            ci[H_FOREIGN] += 1
             return 0.0
-        cf = carray(_ctx_float(), (N_CTX_FLOAT,))
-        if act_id == ci[C_CYLINDER]:
+        si = N_HEADER + s * N_CTX_INT
+        cf = carray(_ctx_float(), (N_SLOTS * N_CTX_FLOAT,))[s * N_CTX_FLOAT : (s + 1) * N_CTX_FLOAT]
+        if act_id == ci[si + C_CYLINDER]:
             return cf[F_TAU]
-        if act_id == ci[C_FRICTION]:
-            return hy.friction_torque_kernel(_f64_at(ci[C_QVEL])[0], cf)
+        if act_id == ci[si + C_FRICTION]:
+            return hy.friction_torque_kernel(_f64_at(ci[si + C_QVEL])[0], cf)
         return 0.0
 
     def build(cache):
@@ -216,45 +245,72 @@ def _element_address(arr: np.ndarray, index: int, count: int = 1) -> int:
     return arr.ctypes.data + index * arr.itemsize
 
 
+def _slot_data(slot: int) -> int:
+    return int(_CTX_INT[N_HEADER + slot * N_CTX_INT + C_DATA])
+
+
 class FastHydraulicPlugin(HydraulicPlugin):
     """:class:`~exo_mj.hydraulics.HydraulicPlugin` with native callbacks: same API, same semantics.
 
-    Bound to one MjData; MuJoCo callbacks are process-global, so one plugin (of either kind)
-    per process at a time.  Constructing it compiles or loads the callbacks (:func:`warm_up`).
+    Each bound plugin fills one slot of the context table (up to :data:`N_SLOTS` at a time);
+    the callbacks, installed while any native plugin is bound, find the slot of the ``d``
+    they are called for.  Constructing a plugin compiles or loads the callbacks (:func:`warm_up`).
     """
+
+    kind: ClassVar[str] = "native"
 
     def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, hp: HydraulicParams, ids: PluginIds):
         super().__init__(model, data, hp, ids)
         if not hasattr(data, "_address"):
             raise RuntimeError("these mujoco bindings do not expose MjData._address; use the Python plugin")
         self._callbacks = callbacks()
+        self._slot = -1
+
+    @classmethod
+    def _foreign_now(cls) -> int:
+        return int(_CTX_INT[H_FOREIGN])
 
     def _install(self) -> None:
         ids, d = self.ids, self.data
-        _CTX_FLOAT[: hy.N_PARAMS] = self._prm
-        _CTX_FLOAT[F_DT] = self.dt_s
-        _CTX_FLOAT[F_TAU] = 0.0
-        _CTX_INT[C_ACT] = _element_address(d.act, ids.act_adr, 3)
-        _CTX_INT[C_ACT_DOT] = _element_address(d.act_dot, ids.act_adr, 3)
-        _CTX_INT[C_QPOS] = _element_address(d.qpos, ids.qpos_adr)
-        _CTX_INT[C_QVEL] = _element_address(d.qvel, ids.dof_adr)
-        _CTX_INT[C_CTRL] = _element_address(d.ctrl, ids.cylinder)
-        _CTX_INT[C_CYLINDER] = ids.cylinder
-        _CTX_INT[C_FRICTION] = ids.friction
-        _CTX_INT[C_FOREIGN] = 0
-        _CTX_INT[C_DIGEST] = SOURCE_DIGEST
-        _CTX_INT[C_DATA] = int(d._address)
-        mujoco.set_mjcb_act_dyn(self._callbacks.act_dyn.ctypes)
-        mujoco.set_mjcb_act_bias(self._callbacks.act_bias.ctypes)
+        free = [s for s in range(N_SLOTS) if _slot_data(s) == 0]
+        if not free:
+            raise RuntimeError(f"the native hydraulic plugin serves at most {N_SLOTS} MjData at a time")
+        s = free[0]
+        si = N_HEADER + s * N_CTX_INT
+        cf = _CTX_FLOAT[s * N_CTX_FLOAT : (s + 1) * N_CTX_FLOAT]
+        cf[: hy.N_PARAMS] = self._prm
+        cf[F_DT] = self.dt_s
+        cf[F_TAU] = 0.0
+        _CTX_INT[si + C_ACT] = _element_address(d.act, ids.act_adr, 3)
+        _CTX_INT[si + C_ACT_DOT] = _element_address(d.act_dot, ids.act_adr, 3)
+        _CTX_INT[si + C_QPOS] = _element_address(d.qpos, ids.qpos_adr)
+        _CTX_INT[si + C_QVEL] = _element_address(d.qvel, ids.dof_adr)
+        _CTX_INT[si + C_CTRL] = _element_address(d.ctrl, ids.cylinder)
+        _CTX_INT[si + C_CYLINDER] = ids.cylinder
+        _CTX_INT[si + C_FRICTION] = ids.friction
+        _CTX_INT[H_DIGEST] = SOURCE_DIGEST
+        _CTX_INT[si + C_DATA] = int(d._address)  # last: the slot is complete before a callback can find it
+        _CTX_INT[H_USED] = max(int(_CTX_INT[H_USED]), s + 1)
+        self._slot = s
+        if HydraulicPlugin.bound_count() == 1:  # the first native plugin: install the callbacks
+            mujoco.set_mjcb_act_dyn(self._callbacks.act_dyn.ctypes)
+            mujoco.set_mjcb_act_bias(self._callbacks.act_bias.ctypes)
 
     def _uninstall(self) -> None:
-        mujoco.set_mjcb_act_dyn(None)
-        mujoco.set_mjcb_act_bias(None)
-        self._foreign = int(_CTX_INT[C_FOREIGN])
-        _CTX_INT[:] = 0
+        s, self._slot = self._slot, -1
+        if s >= 0:
+            _CTX_INT[N_HEADER + s * N_CTX_INT : N_HEADER + (s + 1) * N_CTX_INT] = 0
+            used = int(_CTX_INT[H_USED])
+            while used > 0 and _slot_data(used - 1) == 0:
+                used -= 1
+            _CTX_INT[H_USED] = used
+        if HydraulicPlugin.bound_count() == 0:
+            mujoco.set_mjcb_act_dyn(None)
+            mujoco.set_mjcb_act_bias(None)
 
-    @property
-    def foreign_calls(self) -> int:
-        if HydraulicPlugin._active is self:
-            return int(_CTX_INT[C_FOREIGN])
-        return self._foreign
+
+def _set_foreign(value: int) -> None:
+    _CTX_INT[H_FOREIGN] = value
+
+
+hy._FOREIGN_COUNTERS.append((FastHydraulicPlugin._foreign_now, _set_foreign))

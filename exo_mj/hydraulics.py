@@ -52,9 +52,11 @@ nominal model uses too.  Importing this module never imports numba; the plugin i
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, fields
+from typing import ClassVar
 
 import mujoco
 import numpy as np
@@ -368,23 +370,55 @@ class PluginIds:
     dof_adr: int  #: knee dof index
 
 
+_ForeignCounter = tuple[Callable[[], int], Callable[[int], None]]
+#: (read, write) of each process-wide count of callbacks for an MjData no plugin is bound to:
+#: the Python plugin's here, the native plugin's registered by exo_mj.fastpath on import.
+_FOREIGN_COUNTERS: list[_ForeignCounter] = []
+
+
+@contextlib.contextmanager
+def foreign_calls_ignored() -> Iterator[None]:
+    """Callbacks for unbound MjData inside this block are not counted as foreign.
+
+    MuJoCo invokes the actuator callbacks while it compiles a model and in ``mj_forward`` on
+    scratch data; :mod:`exo_mj.model` wraps its compile and validation in this, so that loading
+    a model while plugins are bound (one vectorised environment building the next) is not
+    reported as a stray step.  Those calls apply no hydraulics either way.
+    """
+    saved = [(write, read()) for read, write in _FOREIGN_COUNTERS]
+    try:
+        yield
+    finally:
+        for write, value in saved:
+            write(value)
+
+
 class HydraulicPlugin:
     """Installs the hydraulic actuator as MuJoCo ``mjcb_act_dyn``/``mjcb_act_bias`` callbacks.
 
-    MuJoCo callbacks are process-global and are also invoked while a model compiles, so
-    compile first and install inside the context manager only; only one plugin may be active
-    per process.  Use::
+    One plugin is bound to one ``MjData`` (and its model's constants ``hp`` and ``ids``); any
+    number of plugins, for MjData of the same or of different models, may be bound at the same
+    time, and those MjData stepped in any interleaving: all state lives in each ``d.act`` and
+    in the plugin of that data, so each gives the trajectory it gives alone, bit for bit.  Use::
 
         with HydraulicPlugin(model, data, hyd, ids):
             mujoco.mj_step(model, data, nstep=40)
 
-    The plugin is bound to ``data``: a callback for any other MjData (another MjData stepped
-    while the plugin is installed, or a model compiled inside the ``with``) applies no
-    hydraulics and is counted, and leaving the ``with`` then raises RuntimeError.
-    :class:`exo_mj.fastpath.FastHydraulicPlugin` has the same API and semantics.
+    MuJoCo's callbacks are process-global, so the plugins share one pair of them: with one
+    plugin bound, its own methods (no dispatch); with several, module functions that find the
+    plugin of the ``d`` they are called for.  A callback for an MjData that no plugin is bound
+    to (one stepped without a plugin, or a model compiled with raw MuJoCo inside the ``with``)
+    applies no hydraulics and is counted; leaving the ``with`` then raises RuntimeError.
+    Python and native plugins (:class:`exo_mj.fastpath.FastHydraulicPlugin`, same API and
+    semantics) cannot be bound at the same time, since MuJoCo holds one callback of each kind.
     """
 
-    _active: HydraulicPlugin | None = None
+    #: Every bound plugin, by ``id`` of its MjData (each holds its data, so an id is not reused).
+    _bound: ClassVar[dict[int, HydraulicPlugin]] = {}
+    #: Callbacks of the Python plugins for an MjData no plugin is bound to, since import.
+    _foreign_total: ClassVar[int] = 0
+    #: Which MuJoCo callbacks this class installs (plugins of one kind only share a process).
+    kind: ClassVar[str] = "python"
 
     def __init__(self, model: mujoco.MjModel, data: mujoco.MjData, hp: HydraulicParams, ids: PluginIds):
         self.model = model
@@ -400,14 +434,15 @@ class HydraulicPlugin:
         self._qpos = data.qpos
         self._qvel = data.qvel
         self._tau_nm = 0.0
-        self._foreign = 0
+        self._foreign_at_enter: int | None = None  # the process-wide count when bound
+        self._foreign = 0  # foreign calls while this plugin was bound (frozen on exit)
 
     # -- callbacks ----------------------------------------------------------
     def _act_dyn(self, m, d, act_id: int) -> float:
-        if act_id != self.ids.cylinder:
-            return 0.0
         if d is not self.data:
-            self._foreign += 1
+            HydraulicPlugin._foreign_total += 1
+            return 0.0
+        if act_id != self.ids.cylinder:
             return 0.0
         ids = self.ids
         a = ids.act_adr
@@ -432,7 +467,7 @@ class HydraulicPlugin:
 
     def _act_bias(self, m, d, act_id: int) -> float:
         if d is not self.data:
-            self._foreign += 1
+            HydraulicPlugin._foreign_total += 1
             return 0.0
         if act_id == self.ids.cylinder:
             return self._tau_nm
@@ -441,39 +476,106 @@ class HydraulicPlugin:
         return 0.0
 
     # -- installation (overridden by the native plugin) ---------------------
+    @classmethod
+    def _foreign_now(cls) -> int:
+        return HydraulicPlugin._foreign_total
+
     def _install(self) -> None:
-        mujoco.set_mjcb_act_dyn(self._act_dyn)
-        mujoco.set_mjcb_act_bias(self._act_bias)
+        _install_python_callbacks()
 
     def _uninstall(self) -> None:
-        mujoco.set_mjcb_act_dyn(None)
-        mujoco.set_mjcb_act_bias(None)
+        _install_python_callbacks()
+
+    @property
+    def bound(self) -> bool:
+        """Whether this plugin is bound (inside its ``with``)."""
+        return HydraulicPlugin._bound.get(id(self.data)) is self
 
     @property
     def foreign_calls(self) -> int:
-        """Callbacks refused so far because they came for an MjData other than ``data``."""
+        """Callbacks for an MjData no plugin is bound to, while this plugin was bound."""
+        if self.bound and self._foreign_at_enter is not None:
+            return self._foreign_now() - self._foreign_at_enter
         return self._foreign
+
+    @staticmethod
+    def bound_count() -> int:
+        """How many plugins (of either kind) are bound in this process."""
+        return len(HydraulicPlugin._bound)
 
     # -- context manager ----------------------------------------------------
     def __enter__(self) -> HydraulicPlugin:
-        if HydraulicPlugin._active is not None:
-            raise RuntimeError("another HydraulicPlugin is already installed in this process")
-        if mujoco.get_mjcb_act_dyn() is not None or mujoco.get_mjcb_act_bias() is not None:
+        bound = HydraulicPlugin._bound
+        other = bound.get(id(self.data))
+        if other is not None:
+            raise RuntimeError("a hydraulic plugin is already bound to this MjData; use one plugin per MjData")
+        if bound:
+            kind = next(iter(bound.values())).kind
+            if kind != self.kind:
+                raise RuntimeError(
+                    f"a {kind} hydraulic plugin is bound in this process and this one is {self.kind}: MuJoCo has "
+                    "one act_dyn/act_bias callback, so bind plugins of one kind at a time (make_plugin(fast=...))"
+                )
+        elif mujoco.get_mjcb_act_dyn() is not None or mujoco.get_mjcb_act_bias() is not None:
             raise RuntimeError("mjcb_act_dyn/mjcb_act_bias are already set by someone else")
-        self._foreign = 0
-        self._install()
-        HydraulicPlugin._active = self
+        self._foreign_at_enter = self._foreign_now()
+        bound[id(self.data)] = self
+        try:
+            self._install()
+        except BaseException:
+            del bound[id(self.data)]
+            raise
         return self
 
     def __exit__(self, exc_type, *exc) -> None:
         try:
             foreign = self.foreign_calls
         finally:
+            self._foreign = foreign
+            del HydraulicPlugin._bound[id(self.data)]
             self._uninstall()
-            HydraulicPlugin._active = None
         if foreign and exc_type is None:
             raise RuntimeError(
-                f"the hydraulic callbacks were invoked {foreign} time(s) for an MjData other than the one "
-                "the plugin is bound to and applied no hydraulics there; step only the bound MjData and "
-                "compile models outside the plugin's 'with' block"
+                f"the hydraulic callbacks were invoked {foreign} time(s) for an MjData no plugin is bound to "
+                "and applied no hydraulics there; bind a plugin to every MjData you step and compile models "
+                "with exo_mj.model (or outside the plugin's 'with' block)"
             )
+
+
+def _dispatch_act_dyn(m, d, act_id: int) -> float:
+    """mjcb_act_dyn with several Python plugins bound: the one bound to ``d``."""
+    plugin = HydraulicPlugin._bound.get(id(d))
+    if plugin is None:
+        HydraulicPlugin._foreign_total += 1
+        return 0.0
+    return plugin._act_dyn(m, d, act_id)
+
+
+def _dispatch_act_bias(m, d, act_id: int) -> float:
+    """mjcb_act_bias with several Python plugins bound: the one bound to ``d``."""
+    plugin = HydraulicPlugin._bound.get(id(d))
+    if plugin is None:
+        HydraulicPlugin._foreign_total += 1
+        return 0.0
+    return plugin._act_bias(m, d, act_id)
+
+
+def _install_python_callbacks() -> None:
+    """Point MuJoCo's callbacks at the bound Python plugins: none, the only one, or the dispatchers."""
+    bound = list(HydraulicPlugin._bound.values())
+    if not bound:
+        mujoco.set_mjcb_act_dyn(None)
+        mujoco.set_mjcb_act_bias(None)
+    elif len(bound) == 1:
+        mujoco.set_mjcb_act_dyn(bound[0]._act_dyn)
+        mujoco.set_mjcb_act_bias(bound[0]._act_bias)
+    else:
+        mujoco.set_mjcb_act_dyn(_dispatch_act_dyn)
+        mujoco.set_mjcb_act_bias(_dispatch_act_bias)
+
+
+def _set_python_foreign(value: int) -> None:
+    HydraulicPlugin._foreign_total = value
+
+
+_FOREIGN_COUNTERS.append((HydraulicPlugin._foreign_now, _set_python_foreign))

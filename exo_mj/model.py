@@ -26,7 +26,7 @@ import mujoco
 import numpy as np
 
 from . import jit
-from .hydraulics import HydraulicPlugin, PluginIds
+from .hydraulics import HydraulicPlugin, PluginIds, foreign_calls_ignored
 from .params import HYD_NUMERIC_FIELDS, HydraulicParams, ParameterError
 from .rig import DATASHEET_NUMERIC_FIELDS, DERIVED_NUMERICS, ValveDatasheet, oil_column_mode, valve_figures
 
@@ -106,9 +106,8 @@ class KneeExoModel:
         loop, while ``mj_resetDataKeyframe``, which every run starts with, restores all of it in
         microseconds; runs are therefore bit-identical whether or not the data is reused
         (tests/test_closed_loop.py).  :func:`exo_mj.sim.simulate` borrows it.
-        Runs cannot overlap in one process anyway (MuJoCo's actuator callbacks are process-wide,
-        and the hydraulic plugin allows one at a time); the lock keeps a second run from
-        resetting the data of a running one before it is refused at the plugin.
+        Runs may overlap in one process (a hydraulic plugin is bound per MjData): the lock gives
+        a second run that starts while the first holds the reusable data an MjData of its own.
         """
         lock, data = self._scratch
         if not lock.acquire(blocking=False):
@@ -250,10 +249,11 @@ def hydraulics_from_model(model: mujoco.MjModel) -> HydraulicParams:
 
 
 def _compile(spec: mujoco.MjSpec, source: str) -> mujoco.MjModel:
-    if HydraulicPlugin._active is not None:
-        raise ModelError("cannot compile a model while a HydraulicPlugin is installed (callbacks are global)")
+    # MuJoCo calls the actuator callbacks while compiling, for a scratch mjData no plugin is
+    # bound to; those calls apply no hydraulics and are not stray steps (plugins may be bound).
     try:
-        return spec.compile()
+        with foreign_calls_ignored():
+            return spec.compile()
     except Exception as exc:  # mujoco raises ValueError with the compiler's message
         raise ModelError(f"MJCF {source} does not compile: {exc}") from None
 
@@ -320,7 +320,8 @@ def load_model(
         num.data = [float(value)]
         edits[name] = float(value)
     model = _compile(spec, str(p))
-    return validate(model, p, sha, edits)
+    with foreign_calls_ignored():  # validate runs mj_forward on scratch data
+        return validate(model, p, sha, edits)
 
 
 def load_model_shared(

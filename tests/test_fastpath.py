@@ -168,17 +168,17 @@ def test_native_callbacks_are_installed_without_trampoline(fp, km):
 
 
 @pytest.mark.parametrize("fast", [False, pytest.param(True, marks=needs_numba)])
-def test_plugin_refuses_another_mjdata(km, fast):
-    """Stepping a second MjData while a plugin is bound to the first applies no hydraulics
-    to it (its pressures stay put; with actdim > 1 MuJoCo leaves act_dot to the callback),
-    leaves the bound data correct, and leaving the ``with`` raises."""
+def test_unbound_mjdata_gets_no_hydraulics_and_is_reported(km, fast):
+    """Stepping an MjData no plugin is bound to, while a plugin is bound to another, applies
+    no hydraulics to it (its pressures stay put; with actdim > 1 MuJoCo leaves act_dot to the
+    callback), leaves the bound data correct, and leaving the ``with`` raises."""
     m = km.model
     d1, d2, ref = (mujoco.MjData(m) for _ in range(3))
     for d in (d1, d2, ref):
         initial_state(km, d, 0.3, 0.35)
         d.ctrl[km.plugin_ids.cylinder] = 0.2
     act0 = d2.act.copy()
-    with pytest.raises(RuntimeError, match="other than the one the plugin is bound to"):
+    with pytest.raises(RuntimeError, match="no plugin is bound to"):
         with make_plugin(m, d1, km.hyd, km.plugin_ids, fast=fast) as plugin:
             mujoco.mj_step(m, d1, nstep=50)
             mujoco.mj_step(m, d2, nstep=10)
@@ -192,24 +192,36 @@ def test_plugin_refuses_another_mjdata(km, fast):
 
 @needs_numba
 def test_compiling_a_model_inside_the_fast_plugin_is_reported(fp, km):
-    """MuJoCo calls the callbacks while compiling (docs/notes.md §3; exo_mj.model refuses to compile
-    inside a plugin, raw MuJoCo does not): the native plugin refuses those calls (they are for
-    another mjData) and says so when the ``with`` ends."""
+    """MuJoCo calls the callbacks while compiling (docs/notes.md §3): a raw MuJoCo compile
+    inside a plugin's ``with`` is reported when it ends (those calls are for an unbound
+    mjData); exo_mj.model's own loading is not, since it applies no hydraulics either way."""
     d = mujoco.MjData(km.model)
     initial_state(km, d, 0.3, 0.3)
-    with pytest.raises(RuntimeError, match="compile models outside"):
+    with make_plugin(km.model, d, km.hyd, km.plugin_ids, fast=True) as plugin:
+        load_model(payload_kg=0.5)
+        assert plugin.foreign_calls == 0
+    with pytest.raises(RuntimeError, match="compile models"):
         with make_plugin(km.model, d, km.hyd, km.plugin_ids, fast=True):
             mujoco.MjModel.from_xml_path(str(km.path))
 
 
 @pytest.mark.parametrize("second_fast", [False, pytest.param(True, marks=needs_numba)])
-def test_one_plugin_per_process(km, second_fast):
-    d = mujoco.MjData(km.model)
-    with make_plugin(km.model, d, km.hyd, km.plugin_ids, fast=False):
-        with pytest.raises(RuntimeError, match="already installed"):
+def test_one_plugin_per_mjdata_and_one_kind_per_process(km, second_fast):
+    """A second plugin for the same MjData is refused, and so is a plugin of the other kind
+    while one is bound (MuJoCo holds one callback); a second MjData of the same kind is fine."""
+    d, other = mujoco.MjData(km.model), mujoco.MjData(km.model)
+    with make_plugin(km.model, d, km.hyd, km.plugin_ids, fast=second_fast):
+        with pytest.raises(RuntimeError, match="already bound to this MjData"):
             with make_plugin(km.model, d, km.hyd, km.plugin_ids, fast=second_fast):
                 pass
-    assert mujoco.get_mjcb_act_dyn() is None
+        with make_plugin(km.model, other, km.hyd, km.plugin_ids, fast=second_fast):
+            pass
+    if jit.numba_available():
+        with make_plugin(km.model, d, km.hyd, km.plugin_ids, fast=not second_fast):
+            with pytest.raises(RuntimeError, match="one kind at a time"):
+                with make_plugin(km.model, other, km.hyd, km.plugin_ids, fast=second_fast):
+                    pass
+    assert mujoco.get_mjcb_act_dyn() is None and hy.HydraulicPlugin.bound_count() == 0
 
 
 # -- selection and start-up -------------------------------------------------------------------
