@@ -307,6 +307,11 @@ class Plant:
         body_quat[:] = self._xquat[self._body_ids]
         site_pos_m[:] = self._site_xpos[self._site_ids]
 
+    @property
+    def data(self) -> mujoco.MjData:
+        """The MjData of the plant while it is entered (read it, e.g. to render; never step it)."""
+        return self._require_data()
+
     def _require_data(self) -> mujoco.MjData:
         if self._data is None:
             raise RuntimeError("use the Plant inside 'with plant:' (it borrows MjData and installs the plugin)")

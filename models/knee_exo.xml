@@ -89,6 +89,13 @@
 
   <worldbody>
     <light name="key" pos="0.3 -1.5 1.5" dir="-0.2 1 -0.8"/>
+    <!-- Scene for rendering only (exo_mj.render, exo-mj render/view): a floor and a backdrop
+         behind the rig, both visual (class "visual": no contact, no mass), and a fixed side
+         camera looking along +y at the knee's plane of motion (x forward, z up), 1.3 m away;
+         fovy 45 deg shows z from about -0.1 to 1.0 m: thigh, shank and foot end. -->
+    <geom name="floor" class="visual" type="plane" size="1.5 1.5 0.05" rgba="0.82 0.84 0.86 1"/>
+    <geom name="backdrop" class="visual" type="box" pos="0 0.6 0.75" size="1.5 0.01 0.75" rgba="0.93 0.94 0.95 1"/>
+    <camera name="side" pos="0.1 -1.3 0.45" xyaxes="1 0 0 0 0 1" fovy="45"/>
     <!-- Fixed thigh link of the bench rig; the knee is at its origin. -->
     <body name="thigh" pos="0 0 0.6">
       <geom name="thigh_link" class="visual" type="capsule" fromto="0 0 0 0.42 0 0" size="0.045"
