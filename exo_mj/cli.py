@@ -5,6 +5,8 @@
     exo-mj replay  --valve FILE.csv --out DIR
     exo-mj bench   [--json PATH]
     exo-mj sweep   CONFIG.toml --out DIR [--workers N] [--scheduler ADDRESS]
+    exo-mj render  RUN_DIR [--out FILE.mp4] [--fps 30] [--width W --height H]
+    exo-mj view    [--model PATH] [--experiment setN ...]
 
 Bad input ends with one line ``exo-mj: error: …`` on stderr and exit code 2; a failed
 (diverged) run exits 1 and an interrupted one 130, both after writing their partial outputs.
@@ -45,6 +47,97 @@ def _add_rerun(p: argparse.ArgumentParser) -> None:
         "--connect", metavar="URL", default=None, help="stream live to a running viewer (rerun+http://…/proxy)"
     )
     g.add_argument("--no-rrd", action="store_true", help="no Rerun output")
+
+
+# -- video and viewer (exo_mj.render, exo_mj.viewer) ------------------------------------------------
+def _add_frame_size(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--fps", type=_pos_float, default=30.0, help="video frame rate [1/s] (default 30)")
+    p.add_argument("--width", type=_pos_int, default=640, help="frame width [px] (default 640)")
+    p.add_argument("--height", type=_pos_int, default=480, help="frame height [px] (default 480)")
+    p.add_argument("--no-overlay", action="store_true", help="no t and F_hm text in the frames")
+
+
+def _add_video_option(run: argparse.ArgumentParser) -> None:
+    run.add_argument(
+        "--video", type=Path, default=None, metavar="FILE.mp4", help="also render the run to an MP4 (extra .[video])"
+    )
+    _add_frame_size(run)
+
+
+def _add_render_view(sub) -> None:
+    rd = sub.add_parser("render", help="MP4 of a finished run from its timeseries.csv (offscreen, extra .[video])")
+    rd.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="directory of a finished exo-mj run")
+    rd.add_argument("--out", type=Path, default=None, help="video file (default RUN_DIR/run.mp4)")
+    _add_model(rd)
+    _add_frame_size(rd)
+
+    vw = sub.add_parser("view", help="MuJoCo's viewer on an experiment running at real-time pace (needs a display)")
+    _add_model(vw)
+    vw.add_argument("--experiment", choices=EXPERIMENTS, default="set3")
+    vw.add_argument("--high", choices=HIGH_LEVEL_NAMES, default=None, help="high-level force loop (Set2–4)")
+    vw.add_argument("--low", choices=LOW_LEVEL_NAMES, default=None, help="low-level motion loop")
+    vw.add_argument("--payload-kg", type=float, default=None, help="payload mass [kg] (Set4 default 1.72)")
+    vw.add_argument("--duration", type=float, default=None, help="simulated time [s]")
+    vw.add_argument("--seed", type=_nonneg_int, default=0)
+    vw.add_argument("--human", choices=HUMAN_MOTIONS, default="smooth_random")
+
+
+def _render_view_command(args) -> int:
+    """exo-mj render / exo-mj view; a missing GL backend or display is one line and exit 2."""
+    from .render import NoGLBackend, render_run
+    from .viewer import NoDisplay, view_experiment
+
+    try:
+        if args.command == "render":
+            out, frames = render_run(
+                args.run_dir,
+                args.out,
+                model_path=args.model,
+                fps=args.fps,
+                width=args.width,
+                height=args.height,
+                overlay=not args.no_overlay,
+            )
+            print(f"{frames} frames -> {out}")
+            return 0
+        from .experiments import configure
+
+        cfg = configure(
+            args.experiment,
+            high=args.high,
+            low=args.low,
+            payload_kg=args.payload_kg,
+            duration_s=args.duration,
+            seed=args.seed,
+            human_kind=args.human,
+        )
+        print(f"view: {view_experiment(cfg, model_path=args.model)}")
+        return 0
+    except (NoGLBackend, NoDisplay) as exc:
+        print(f"exo-mj: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
+
+
+def _run_video(args, code: int) -> int:
+    """``run --video``: render the run just written (also a failed one's partial trajectory);
+    a video that cannot be made is one line and exit 2, the run's outputs stay as written."""
+    from .render import NoGLBackend, RenderError, render_run
+
+    try:
+        out, frames = render_run(
+            args.out,
+            args.video,
+            model_path=args.model,
+            fps=args.fps,
+            width=args.width,
+            height=args.height,
+            overlay=not args.no_overlay,
+        )
+    except (NoGLBackend, RenderError) as exc:
+        print(f"exo-mj: error: video not written: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 2
+    print(f"video: {frames} frames -> {out}")
+    return code
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -92,6 +185,7 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--nominal", type=Path, default=None, help="controller θ̂(0) from `exo-mj identify` (nominal.json)")
     run.add_argument("--out", type=Path, required=True, help="output directory")
     _add_rerun(run)
+    _add_video_option(run)
 
     t1 = sub.add_parser("table1", help="reproduce the paper's Table 1 (7 runs, in parallel)")
     _add_model(t1)
@@ -125,6 +219,8 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="run on Dask: scheduler address (tcp://host:8786) or scheduler file; pip install -e .[dask]",
     )
+
+    _add_render_view(sub)
 
     bn = sub.add_parser("bench", help="measure µs per physics step: raw MuJoCo vs plant vs closed loop")
     _add_model(bn)
@@ -205,7 +301,8 @@ def main(argv: list[str] | None = None) -> int:
                 progress=stderr_progress(f"{cfg.experiment}"),
                 nominal=_nominal(args.nominal),
             )
-            return _report(res)
+            code = _report(res)
+            return _run_video(args, code) if args.video is not None else code
         if args.command == "replay":
             from .runner import run_replay
 
@@ -244,6 +341,8 @@ def main(argv: list[str] | None = None) -> int:
             )
             print(res.summary())
             return res.exit_code
+        if args.command in ("render", "view"):
+            return _render_view_command(args)
         if args.command == "bench":
             from .bench import run_bench, target_lines
             from .runner import prepare_out_dir

@@ -18,10 +18,13 @@ t_i = i/fps, for every t_i in the run, so a run of T seconds gives round(T·fps)
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import importlib
 import math
 import os
+import sys
+import warnings
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -33,6 +36,7 @@ from .model import KneeExoModel, ModelError
 #: Backends tried in order when MUJOCO_GL is unset.
 BACKENDS = ("egl", "osmesa", "glfw")
 DEFAULT_CAMERA = "side"
+SHADOW_MAP_PX = 1024  #: side of the shadow map [px] (visual quality; see FrameRenderer)
 #: What to install per backend (Debian/Ubuntu package names).
 INSTALL_HINT = (
     "install EGL (apt-get install libegl1 libgl1-mesa-dri) or OSMesa (apt-get install libosmesa6) "
@@ -57,18 +61,38 @@ def _context_class(backend: str):
     return importlib.import_module(module).GLContext
 
 
-def open_gl_context(width: int, height: int):
-    """A current OpenGL context of the first working backend; raises :class:`NoGLBackend`."""
+def _brief(exc: BaseException) -> str:
+    text = " ".join(str(exc).split())
+    return f"{type(exc).__name__}: {text if len(text) <= 90 else text[:90].rsplit(' ', 1)[0] + ' ...'}"
+
+
+def open_gl_context(model: mujoco.MjModel, width: int, height: int, font: int):
+    """(GL context, MjrContext, backend name) of the first backend on which MuJoCo can make
+    its rendering context; raises :class:`NoGLBackend`.  (A GLFW context without a display is
+    created without an error; only MuJoCo's context creation shows that it does not work.)"""
     requested = os.environ.get("MUJOCO_GL", "").strip().lower()
     candidates = (requested,) if requested in BACKENDS else BACKENDS
     tried = []
-    for backend in candidates:
-        try:
-            ctx = _context_class(backend)(width, height)
-            ctx.make_current()
-            return ctx, backend
-        except Exception as exc:  # each backend fails in its own way (ImportError, EGL/GLFW errors)
-            tried.append(f"{backend} ({type(exc).__name__}: {' '.join(str(exc).split())[:80]})")
+    # A backend whose library is missing leaves a half-built GLContext whose __del__ fails
+    # noisily when the exception is dropped; that is the failure already reported here.
+    hook = sys.unraisablehook
+    sys.unraisablehook = lambda unraisable: None
+    try:
+        for backend in candidates:
+            gl = None
+            try:
+                with warnings.catch_warnings():  # GLFW warns for each call it cannot make
+                    warnings.simplefilter("ignore")
+                    gl = _context_class(backend)(width, height)
+                    gl.make_current()
+                    return gl, mujoco.MjrContext(model, font), backend
+            except Exception as exc:  # each backend fails in its own way (ImportError, EGL/GLFW errors)
+                tried.append(f"{backend} ({_brief(exc)})")
+                with contextlib.suppress(Exception):
+                    if gl is not None:
+                        gl.free()
+    finally:
+        sys.unraisablehook = hook
     raise NoGLBackend(
         f"no OpenGL backend for offscreen rendering; tried MUJOCO_GL = {', '.join(tried)}; {INSTALL_HINT}"
     )
@@ -94,18 +118,20 @@ class FrameRenderer:
             raise ModelError(f"model has no camera named {camera!r}; cameras present: {names}")
         self.km, self.model = km, m
         self.width, self.height = int(width), int(height)
-        # The offscreen buffer must hold the frame; the value only sizes the buffer.
+        # Visual settings only (no effect on the physics): the offscreen buffer must hold the
+        # frame, and a 1024² shadow map is ample at these sizes, while MuJoCo's default 4096²
+        # makes a frame ~10x slower on a software renderer (Mesa llvmpipe).
         m.vis.global_.offwidth = max(int(m.vis.global_.offwidth), self.width)
         m.vis.global_.offheight = max(int(m.vis.global_.offheight), self.height)
-        self._gl, self.backend = open_gl_context(self.width, self.height)
+        m.vis.quality.shadowsize = min(int(m.vis.quality.shadowsize), SHADOW_MAP_PX)
+        font = mujoco.mjtFontScale.mjFONTSCALE_150 if self.width >= 480 else mujoco.mjtFontScale.mjFONTSCALE_100
+        self._gl, self._ctx, self.backend = open_gl_context(m, self.width, self.height, font)
         self._data = mujoco.MjData(m)
         self._scene = mujoco.MjvScene(m, maxgeom=1000)
         self._camera = mujoco.MjvCamera()
         self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
         self._camera.fixedcamid = cam
         self._option = mujoco.MjvOption()
-        font = mujoco.mjtFontScale.mjFONTSCALE_150 if self.width >= 480 else mujoco.mjtFontScale.mjFONTSCALE_100
-        self._ctx = mujoco.MjrContext(m, font)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
         self._rect = mujoco.MjrRect(0, 0, self.width, self.height)
         self._pixels = np.zeros((self.height, self.width, 3), dtype=np.uint8)
@@ -223,6 +249,10 @@ def write_video(
     out = Path(out)
     if out.suffix.lower() != ".mp4":
         raise RenderError(f"video file {out} must end in .mp4")
+    if width % 2 or height % 2:
+        raise RenderError(f"frame size {width}x{height} px must be even in both directions (H.264)")
+    if not out.parent.is_dir():
+        raise RenderError(f"cannot write {out}: directory {out.parent} does not exist")
     idx = frame_samples(traj["t_s"], fps)
     with FrameRenderer(km, width, height, camera) as fr:
         writer = _writer(out, fps)
