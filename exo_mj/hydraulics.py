@@ -377,18 +377,28 @@ _FOREIGN_COUNTERS: list[_ForeignCounter] = []
 
 
 @contextlib.contextmanager
-def foreign_calls_ignored() -> Iterator[None]:
-    """Callbacks for unbound MjData inside this block are not counted as foreign.
+def loading_models() -> Iterator[None]:
+    """Compile and validate models while plugins may be bound (used by :mod:`exo_mj.model`).
 
-    MuJoCo invokes the actuator callbacks while it compiles a model and in ``mj_forward`` on
-    scratch data; :mod:`exo_mj.model` wraps its compile and validation in this, so that loading
-    a model while plugins are bound (one vectorised environment building the next) is not
-    reported as a stray step.  Those calls apply no hydraulics either way.
+    MuJoCo invokes the actuator callbacks while it compiles a model, for scratch data of its
+    own, and validation runs ``mj_forward`` on scratch MjData.  Native callbacks find no slot
+    for those and apply nothing; inside this block such calls are not counted as foreign.  The
+    bindings cannot call a *Python* callback for data that is being compiled (the compile fails
+    with "Python exception raised"), so while Python plugins are bound the callbacks are
+    uninstalled for the duration of the block and reinstalled after it.  In that time no
+    hydraulics act on any MjData: load models in the thread that steps them (as the
+    environments and the sweeps do), or use the native plugin, if other threads step.
     """
     saved = [(write, read()) for read, write in _FOREIGN_COUNTERS]
+    python_bound = any(p.kind == "python" for p in HydraulicPlugin._bound.values())
+    if python_bound:
+        mujoco.set_mjcb_act_dyn(None)
+        mujoco.set_mjcb_act_bias(None)
     try:
         yield
     finally:
+        if python_bound:
+            _install_python_callbacks()
         for write, value in saved:
             write(value)
 
@@ -409,6 +419,7 @@ class HydraulicPlugin:
     plugin of the ``d`` they are called for.  A callback for an MjData that no plugin is bound
     to (one stepped without a plugin, or a model compiled with raw MuJoCo inside the ``with``)
     applies no hydraulics and is counted; leaving the ``with`` then raises RuntimeError.
+    :mod:`exo_mj.model` loads models while plugins are bound (:func:`loading_models`).
     Python and native plugins (:class:`exo_mj.fastpath.FastHydraulicPlugin`, same API and
     semantics) cannot be bound at the same time, since MuJoCo holds one callback of each kind.
     """

@@ -26,7 +26,7 @@ import mujoco
 import numpy as np
 
 from . import jit
-from .hydraulics import HydraulicPlugin, PluginIds, foreign_calls_ignored
+from .hydraulics import HydraulicPlugin, PluginIds, loading_models
 from .params import HYD_NUMERIC_FIELDS, HydraulicParams, ParameterError
 from .rig import DATASHEET_NUMERIC_FIELDS, DERIVED_NUMERICS, ValveDatasheet, oil_column_mode, valve_figures
 
@@ -249,10 +249,10 @@ def hydraulics_from_model(model: mujoco.MjModel) -> HydraulicParams:
 
 
 def _compile(spec: mujoco.MjSpec, source: str) -> mujoco.MjModel:
-    # MuJoCo calls the actuator callbacks while compiling, for a scratch mjData no plugin is
-    # bound to; those calls apply no hydraulics and are not stray steps (plugins may be bound).
+    # MuJoCo calls the actuator callbacks while compiling, for scratch data no plugin is bound
+    # to: not stray steps (plugins may be bound; hydraulics.loading_models).
     try:
-        with foreign_calls_ignored():
+        with loading_models():
             return spec.compile()
     except Exception as exc:  # mujoco raises ValueError with the compiler's message
         raise ModelError(f"MJCF {source} does not compile: {exc}") from None
@@ -320,7 +320,7 @@ def load_model(
         num.data = [float(value)]
         edits[name] = float(value)
     model = _compile(spec, str(p))
-    with foreign_calls_ignored():  # validate runs mj_forward on scratch data
+    with loading_models():  # validate runs mj_forward on scratch data
         return validate(model, p, sha, edits)
 
 

@@ -36,6 +36,8 @@ from .model import KneeExoModel, ModelError
 #: Backends tried in order when MUJOCO_GL is unset.
 BACKENDS = ("egl", "osmesa", "glfw")
 DEFAULT_CAMERA = "side"
+FALLBACK_LOOKAT_M = (0.1, 0.0, 0.45)  #: free camera of a model without "side": the side camera's view
+FALLBACK_DISTANCE_M = 1.3
 SHADOW_MAP_PX = 1024  #: side of the shadow map [px] (visual quality; see FrameRenderer)
 #: What to install per backend (Debian/Ubuntu package names).
 INSTALL_HINT = (
@@ -104,7 +106,8 @@ class FrameRenderer:
     Args:
         km: the validated model (its knee and human-limb qpos indices place the poses).
         width, height: frame size [px], 16..4096.
-        camera: name of a camera of the MJCF.
+        camera: name of a camera of the MJCF; a model without the default ``side`` camera
+            is seen from the same place by a free camera.
     """
 
     def __init__(self, km: KneeExoModel, width: int = 640, height: int = 480, camera: str = DEFAULT_CAMERA) -> None:
@@ -113,7 +116,7 @@ class FrameRenderer:
                 raise RenderError(f"{name} = {v!r} px must be a whole number in [16, 4096]")
         m = km.model
         cam = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_CAMERA, camera)
-        if cam < 0:
+        if cam < 0 and camera != DEFAULT_CAMERA:
             names = [m.camera(i).name for i in range(m.ncam)]
             raise ModelError(f"model has no camera named {camera!r}; cameras present: {names}")
         self.km, self.model = km, m
@@ -129,8 +132,14 @@ class FrameRenderer:
         self._data = mujoco.MjData(m)
         self._scene = mujoco.MjvScene(m, maxgeom=1000)
         self._camera = mujoco.MjvCamera()
-        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
-        self._camera.fixedcamid = cam
+        if cam >= 0:
+            self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+            self._camera.fixedcamid = cam
+        else:  # a model without the side camera (an older MJCF): the same view, as a free camera
+            self._camera.type = mujoco.mjtCamera.mjCAMERA_FREE
+            self._camera.lookat[:] = FALLBACK_LOOKAT_M
+            self._camera.distance = FALLBACK_DISTANCE_M
+            self._camera.azimuth, self._camera.elevation = 90.0, 0.0  # looking along +y, level
         self._option = mujoco.MjvOption()
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN, self._ctx)
         self._rect = mujoco.MjrRect(0, 0, self.width, self.height)

@@ -90,9 +90,11 @@
   <worldbody>
     <light name="key" pos="0.3 -1.5 1.5" dir="-0.2 1 -0.8"/>
     <!-- Scene for rendering only (exo_mj.render, exo-mj render/view): a floor and a backdrop
-         behind the rig, both visual (class "visual": no contact, no mass), and a fixed side
+         behind the rig, both visual (class "visual": no contact, no mass), a shadowless fill
+         light from above (the key light's spot leaves the floor dark), and a fixed side
          camera looking along +y at the knee's plane of motion (x forward, z up), 1.3 m away;
          fovy 45 deg shows z from about -0.1 to 1.0 m: thigh, shank and foot end. -->
+    <light name="fill" directional="true" dir="0 0.4 -1" diffuse="0.35 0.35 0.35" specular="0 0 0" castshadow="false"/>
     <geom name="floor" class="visual" type="plane" size="1.5 1.5 0.05" rgba="0.82 0.84 0.86 1"/>
     <geom name="backdrop" class="visual" type="box" pos="0 0.6 0.75" size="1.5 0.01 0.75" rgba="0.93 0.94 0.95 1"/>
     <camera name="side" pos="0.1 -1.3 0.45" xyaxes="1 0 0 0 0 1" fovy="45"/>

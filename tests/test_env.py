@@ -17,8 +17,9 @@ from exo_mj.record import read_timeseries_csv  # noqa: E402
 VALVE, MOTION = "exo_mj/KneeExoValve-v0", "exo_mj/KneeExoMotion-v0"
 
 
-def _episode(env, policy, seed: int, options=None):
+def _episode(env, make_policy, seed: int, options=None):
     obs, info = env.reset(seed=seed, options=options)
+    policy = make_policy(env)
     policy.reset(obs)
     obs_list, infos = [obs], []
     while True:
@@ -39,16 +40,18 @@ def test_check_env_passes(env_id):
     env.close()
 
 
-def test_arc_baseline_through_motion_env_is_exo_mj_run(tmp_path):
-    """FARC+C3 as a policy of KneeExoMotion-v0 gives the run of ``exo-mj run`` with the same
-    seed bit for bit: every ground-truth column, every measurement and the motion reference."""
+@pytest.mark.parametrize("experiment", ["set3", "set2"])  # FARC+C3 and FARC+C1
+def test_arc_baseline_through_motion_env_is_exo_mj_run(tmp_path, experiment):
+    """FARC with the experiment's low-level loop, FARC as a policy of KneeExoMotion-v0, gives
+    the run of ``exo-mj run`` with the same seed bit for bit: every ground-truth column and
+    every measurement, and the same Table 1 metric."""
     duration, seed = 2.0, 4
     out = tmp_path / "run"
-    argv = ["run", "--experiment", "set3", "--duration", str(duration), "--seed", str(seed), "--out", str(out)]
+    argv = ["run", "--experiment", experiment, "--duration", str(duration), "--seed", str(seed), "--out", str(out)]
     assert cli_main([*argv, "--no-rrd"]) == 0
     run = read_timeseries_csv(out / "timeseries.csv")
-    env = gym.make(MOTION, experiment="set3", episode_s=duration)
-    obs, infos, term, trunc = _episode(env, ARCPolicy.for_env(env), seed)
+    env = gym.make(MOTION, experiment=experiment, episode_s=duration)
+    obs, infos, term, trunc = _episode(env, ARCPolicy.for_env, seed)
     assert trunc and not term and infos[-1]["status"] == "completed"
     assert len(infos) == run["t_s"].size
     for name in PlantTruth._fields:
@@ -139,6 +142,7 @@ def test_divergence_terminates(write_model):
     ps = load_model().hyd.supply_pressure_pa
     path = write_model(set_numeric(default_xml(), "hyd_max_pressure_pa", repr(ps * 1.001)))
     env = gym.make(VALVE, episode_s=3.0, model_path=path, end_stop_hold_s=10.0)
+    assert env.unwrapped.km.path == path.resolve()  # the constructor's model, before any reset
     env.reset(seed=0)
     for k in range(300):
         _, r, term, trunc, info = env.step([1.0 if (k // 5) % 2 == 0 else -1.0])
@@ -147,6 +151,20 @@ def test_divergence_terminates(write_model):
     assert term and info["status"] == "failed" and "diverged" in info["message"]
     assert info["metrics"]["duration_s"] < 3.0
     env.close()
+
+
+def test_an_env_dropped_without_close_unbinds_its_plugin():
+    import gc
+
+    from exo_mj.hydraulics import HydraulicPlugin
+
+    before = HydraulicPlugin.bound_count()
+    env = gym.make(VALVE, episode_s=0.2)
+    env.reset(seed=0)
+    assert HydraulicPlugin.bound_count() == before + 1
+    del env
+    gc.collect()
+    assert HydraulicPlugin.bound_count() == before
 
 
 @pytest.mark.parametrize("mode", ["sync", "async"])
@@ -172,3 +190,16 @@ def test_make_vec_runs_and_each_copy_is_the_env_alone(mode):
     obs = np.array(obs)
     for i in range(2):
         assert np.array_equal(obs[:, i], alone[i])
+
+
+def test_sync_vector_env_on_the_python_plugin_path():
+    """The readable plugin too: copies are built (models compiled) while others are bound."""
+    venv = gym.make_vec(VALVE, num_envs=3, vectorization_mode="sync", episode_s=0.2, native_plugin=False)
+    try:
+        obs, _ = venv.reset(seed=[1, 2, 3])
+        for _ in range(5):
+            obs, *_ = venv.step(np.full((3, 1), 0.1))
+        venv.reset(seed=[4, 5, 6], options={"payload_kg": 0.5})
+    finally:
+        venv.close()
+    assert obs.shape == (3, 6) and np.all(np.isfinite(obs))

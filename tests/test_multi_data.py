@@ -121,3 +121,22 @@ def test_two_closed_loops_side_by_side_match_simulate(models, fast):
         for j, name in enumerate(PlantTruth._fields):
             col = np.array([row[j] for row in got[i]])
             assert np.array_equal(col, want[i][name]), f"run {i}, column {name}"
+
+
+@pytest.mark.parametrize("fast", PATHS)
+def test_loading_a_model_while_plugins_are_bound(models, fast):
+    """exo_mj.model loads (compiles) models while plugins are bound, on both paths, without
+    disturbing the bound data: its trajectory equals one without the load in between."""
+    km = models[0]
+    ref, d = mujoco.MjData(km.model), mujoco.MjData(km.model)
+    for x in (ref, d):
+        _start(km, x, 0.4, 0.1)
+    with km.plugin(ref, fast=fast):
+        mujoco.mj_step(km.model, ref, nstep=400)
+    with km.plugin(d, fast=fast) as plugin:
+        mujoco.mj_step(km.model, d, nstep=200)
+        other = load_model(payload_kg=0.3)
+        mujoco.mj_step(km.model, d, nstep=200)
+        assert plugin.foreign_calls == 0
+    assert other.mech.payload_kg == 0.3
+    assert np.array_equal(_state(d), _state(ref))

@@ -33,6 +33,7 @@ Episodes end ``terminated`` when the plant diverges (non-finite state or a chamb
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -152,7 +153,7 @@ class KneeExoEnv(gym.Env):
         self._km: KneeExoModel | None = None
         self._key: tuple | None = None
         self._plant: Plant | None = None
-        self._build(cfg)
+        self._build(cfg, model_path)
         # Bounds per Measurement field (see OBSERVATION_BOUNDS), then the extras.
         bounds = [OBSERVATION_BOUNDS[f] for f in Measurement._fields]
         bounds += [(-1.0, 1.0) if e == "u_prev" else (0.0, self.episode_s) for e in self.extras]
@@ -314,6 +315,11 @@ class KneeExoEnv(gym.Env):
             self._renderer = None
         self._close_plant()
         self._key = None
+
+    def __del__(self) -> None:
+        # An environment dropped without close() must not leave its plugin bound in the process.
+        with contextlib.suppress(Exception):
+            self._close_plant()
 
     # -- pieces -------------------------------------------------------------------------------
     def _observation(self) -> np.ndarray:
