@@ -140,3 +140,20 @@ def test_loading_a_model_while_plugins_are_bound(models, fast):
         assert plugin.foreign_calls == 0
     assert other.mech.payload_kg == 0.3
     assert np.array_equal(_state(d), _state(ref))
+
+
+@pytest.mark.skipif(not jit.numba_available(), reason="numba not installed")
+def test_native_slot_table_full_is_refused_cleanly(models, monkeypatch):
+    """More MjData than the native context table holds: the next plugin is refused with the
+    capacity in the message, and nothing stays bound."""
+    from exo_mj import fastpath
+
+    km = models[0]
+    monkeypatch.setattr(fastpath, "N_SLOTS", 2)  # the Python side's view of the capacity
+    datas = [mujoco.MjData(km.model) for _ in range(3)]
+    with km.plugin(datas[0], fast=True), km.plugin(datas[1], fast=True):
+        with pytest.raises(RuntimeError, match="at most 2 MjData"):
+            with km.plugin(datas[2], fast=True):
+                pass
+        assert hy.HydraulicPlugin.bound_count() == 2
+    assert hy.HydraulicPlugin.bound_count() == 0 and mujoco.get_mjcb_act_dyn() is None

@@ -156,7 +156,8 @@ class KneeExoEnv(gym.Env):
         self._build(cfg, model_path)
         # Bounds per Measurement field (see OBSERVATION_BOUNDS), then the extras.
         bounds = [OBSERVATION_BOUNDS[f] for f in Measurement._fields]
-        bounds += [(-1.0, 1.0) if e == "u_prev" else (0.0, self.episode_s) for e in self.extras]
+        vlim = self.km.hyd.valve_limit
+        bounds += [(-vlim, vlim) if e == "u_prev" else (0.0, self.episode_s) for e in self.extras]
         low = np.array([b[0] for b in bounds], dtype=np.float64)
         high = np.array([b[1] for b in bounds], dtype=np.float64)
         low[0], high[0] = 0.0, self.episode_s + self.ts
