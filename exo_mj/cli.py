@@ -111,8 +111,9 @@ def _render_view_command(args) -> int:
             seed=args.seed,
             human_kind=args.human,
         )
-        print(f"view: {view_experiment(cfg, model_path=args.model)}")
-        return 0
+        res = view_experiment(cfg, model_path=args.model)
+        print(f"view: {res.status} ({res.message}) after {res.simulated_s:.2f} s simulated in {res.wall_s:.2f} s")
+        return 1 if res.status == "failed" else 0
     except (NoGLBackend, NoDisplay) as exc:
         print(f"exo-mj: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2

@@ -16,6 +16,7 @@ import os
 import sys
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 from .experiments import ExperimentConfig, build_experiment
 from .params import SensorParams
@@ -25,6 +26,15 @@ NO_DISPLAY_HINT = (
     "exo-mj view needs a display (set DISPLAY or WAYLAND_DISPLAY); without one, use "
     "`exo-mj run ... --video FILE.mp4` or `exo-mj render RUN_DIR`, or open the run's run.rrd in the Rerun viewer"
 )
+
+
+class ViewResult(NamedTuple):
+    """How a viewed run ended."""
+
+    status: str  #: "completed", "closed" (window closed) or "failed"
+    message: str  #: "ok", or why it stopped
+    simulated_s: float  #: simulated time shown [s]
+    wall_s: float  #: wall time of the loop, from the first sample [s] (≥ simulated_s: real-time pace)
 
 
 class NoDisplay(RuntimeError):
@@ -50,10 +60,10 @@ def view_experiment(
     model_path: str | Path | None = None,
     sensors: SensorParams = SensorParams(),
     gains: dict[str, float] | None = None,
-) -> str:
+) -> ViewResult:
     """Run ``cfg`` in the viewer at real-time pace until it ends or the window is closed.
 
-    Returns how it ended: "completed", "closed" or the divergence message.
+    Returns how it ended (:class:`ViewResult`).
     """
     require_display()
     import mujoco.viewer
@@ -65,9 +75,10 @@ def view_experiment(
         plant.reset(human, n, seed=cfg.seed)
         with mujoco.viewer.launch_passive(km.model, plant.data) as viewer:
             t0 = time.perf_counter()
-            for k in range(n):
+            k = 0
+            while k < n:
                 if not viewer.is_running():
-                    return "closed"
+                    return ViewResult("closed", "the viewer window was closed", k * ts, time.perf_counter() - t0)
                 with viewer.lock():
                     meas = plant.measure()
                     if k == 0:
@@ -76,9 +87,10 @@ def view_experiment(
                     try:
                         plant.advance()
                     except SimulationDiverged as exc:
-                        return str(exc)
+                        return ViewResult("failed", str(exc), (k + 1) * ts, time.perf_counter() - t0)
+                k += 1
                 viewer.sync()
-                lag = t0 + (k + 1) * ts - time.perf_counter()
+                lag = t0 + k * ts - time.perf_counter()
                 if lag > 0:
                     time.sleep(lag)
-    return "completed"
+            return ViewResult("completed", "ok", n * ts, time.perf_counter() - t0)
