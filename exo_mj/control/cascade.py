@@ -156,6 +156,14 @@ class CascadeController:
             return self._fused.state()
         return self._state
 
+    @property
+    def saturated(self) -> bool:
+        """Whether the last command was clipped to the valve limit (the force loop then holds β̂
+        for the next sample: the anti-windup)."""
+        if self._fused is not None:
+            return self._fused.saturated()
+        return self._saturated
+
     def reset(self, meas: Measurement) -> None:
         """x1 = 0, β̂ = β̂(0) (see ForceLoop), filter at rest at the measured q, θ̂e = 0."""
         meas = Measurement._make(map(float, meas))  # float64, as in update
@@ -261,6 +269,9 @@ class _FusedCascade:
         if self.values is None:
             return nan_diagnostics(DIAGNOSTIC_NAMES)
         return dict(zip(DIAGNOSTIC_NAMES, self.values))
+
+    def saturated(self) -> bool:
+        return self.s is not None and self.s[S_SATURATED] != 0.0
 
     def state(self) -> CascadeState | None:
         if self.s is None:
