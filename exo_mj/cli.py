@@ -125,6 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="run on Dask: scheduler address (tcp://host:8786) or scheduler file; pip install -e .[dask]",
     )
+    sw.add_argument("--nominal", type=Path, default=None, help="controller θ̂(0) from `exo-mj identify` (nominal.json)")
 
     bn = sub.add_parser("bench", help="measure µs per physics step: raw MuJoCo vs plant vs closed loop")
     _add_model(bn)
@@ -240,7 +241,12 @@ def main(argv: list[str] | None = None) -> int:
             from .sweep import load_sweep, run_sweep
 
             res = run_sweep(
-                load_sweep(args.config), args.out, model_path=args.model, workers=args.workers, scheduler=args.scheduler
+                load_sweep(args.config),
+                args.out,
+                model_path=args.model,
+                workers=args.workers,
+                scheduler=args.scheduler,
+                nominal=_nominal(args.nominal),
             )
             print(res.summary())
             return res.exit_code

@@ -95,9 +95,16 @@ def substeps_per_sample(km: KneeExoModel, sample_time_s: float) -> int:
     return n
 
 
-def initial_state(km: KneeExoModel, data: mujoco.MjData, q0_rad: float, qh0_rad: float) -> None:
+def initial_state(
+    km: KneeExoModel,
+    data: mujoco.MjData,
+    q0_rad: float,
+    qh0_rad: float,
+    initial_act: tuple[float, float, float] | None = None,
+) -> None:
     """Reset ``data`` to keyframe 'home', place knee and human at rest, and set the chamber
-    pressures that hold the knee statically (valve at its null, spool centred)."""
+    pressures that hold the knee statically (valve at its null, spool centred), or
+    ``initial_act`` = (P1 [Pa], P2 [Pa], x_v [-]) when given."""
     m = km.model
     mujoco.mj_resetDataKeyframe(m, data, km.key_home)
     data.qpos[km.knee_qpos] = q0_rad
@@ -107,7 +114,7 @@ def initial_state(km: KneeExoModel, data: mujoco.MjData, q0_rad: float, qh0_rad:
     tau_hold = km.mech.gravity_nm * math.sin(q0_rad) - km.mech.interface_stiffness_nm_rad * (qh0_rad - q0_rad)
     p1, p2 = null_pressures(tau_hold, km.hyd)
     a = km.plugin_ids.act_adr
-    data.act[a : a + 3] = (p1, p2, 0.0)
+    data.act[a : a + 3] = (p1, p2, 0.0) if initial_act is None else initial_act
     data.ctrl[:] = 0.0
     mujoco.mj_forward(m, data)
 
@@ -202,13 +209,22 @@ class Plant:
             stack.__exit__(*exc)
 
     # -- the sampled-system interface ---------------------------------------------------
-    def reset(self, human: HumanMotion, n_samples: int, *, seed: int = 0, q0_rad: float | None = None) -> None:
+    def reset(
+        self,
+        human: HumanMotion,
+        n_samples: int,
+        *,
+        seed: int = 0,
+        q0_rad: float | None = None,
+        initial_act: tuple[float, float, float] | None = None,
+    ) -> None:
         """Start a run of ``n_samples`` samples at t = 0.
 
         The human intent is sampled once at t_k = k·ts, k = 0..n_samples; the knee starts at
         rest at ``q0_rad`` (default q_h(0)) with the static holding pressures; the sensor
         noise gets a Generator of its own seeded with ``seed`` (the only randomness); the
-        delay line is filled with zeros.
+        delay line is filled with zeros.  ``initial_act``: (P1 [Pa], P2 [Pa], x_v [-]) instead
+        of the holding pressures and the centred spool.
         """
         d = self._require_data()
         if not (isinstance(n_samples, int) and n_samples >= 1):
@@ -218,7 +234,7 @@ class Plant:
         if not np.all(np.isfinite(qh)):
             raise ParameterError("the human motion produced non-finite angles")
         q0 = float(qh[0]) if q0_rad is None else float(q0_rad)
-        initial_state(self.km, d, q0, float(qh[0]))
+        initial_state(self.km, d, q0, float(qh[0]), initial_act)
         suite = SensorSuite(self.sensor_params, np.random.default_rng(seed))
         suite.reset(q0)
         self._measure = suite.measure

@@ -273,8 +273,11 @@ def run_replay(
     """Open-loop run driven by a valve CSV.
 
     Knee and human start at the angles of keyframe ``home`` (edit it to start elsewhere) and
-    the human holds that posture (``detach_human``: no human spring at all); the pressures
-    start at the static holding values.
+    the human holds that posture (``detach_human``: no human spring at all).  The valve starts
+    where the replay does: the spool at u(0) (saturated to ±valve_limit) and the chamber
+    pressures at that spool's pressure equilibrium Ṗ1 = Ṗ2 = 0 at rest at the home angle
+    (:func:`exo_mj.rig.pressure_equilibrium`), so a replay that holds u(0) starts settled
+    instead of with the transient from the leak-free null.
     """
     out = prepare_out_dir(out_dir)
     sink.check(out)
@@ -285,7 +288,13 @@ def run_replay(
     km = load_model(model_path, interface_stiffness_nm_rad=0.0 if detach_human else None)
     key_qpos = km.model.key_qpos[km.key_home]
     q0, qh0 = float(key_qpos[km.knee_qpos]), float(key_qpos[km.human_qpos])
-    res = simulate(km, replay, Hold(qh0), duration_s=duration, sensors=sensors, seed=seed, q0_rad=q0)
+    from .rig import pressure_equilibrium
+
+    xv0 = float(np.clip(replay.u[0], -km.hyd.valve_limit, km.hyd.valve_limit))
+    p1, p2 = pressure_equilibrium(km.hyd, q0, xv0)
+    res = simulate(
+        km, replay, Hold(qh0), duration_s=duration, sensors=sensors, seed=seed, q0_rad=q0, initial_act=(p1, p2, xv0)
+    )
     return write_outputs(
         command="replay",
         config={
@@ -295,6 +304,8 @@ def run_replay(
             "q0_rad": q0,
             "qh0_rad": qh0,
             "detach_human": detach_human,
+            "initial_pressures_pa": [p1, p2],
+            "initial_spool": xv0,
             "sensors": sensors.__dict__.copy(),
         },
         km=km,

@@ -49,6 +49,7 @@ def simulate(
     progress: Callable[[float], None] | None = None,
     delay_samples: int = 0,
     native_plugin: bool | None = None,
+    initial_act: tuple[float, float, float] | None = None,
 ) -> SimResult:
     """Run one closed-loop simulation.
 
@@ -68,6 +69,8 @@ def simulate(
             design; real 100 Hz rigs have up to one sample).  Column ``u`` is what acts.
         native_plugin: the hydraulic plugin (KneeExoModel.plugin): None = native if numba
             loads, True = native, False = the readable Python one; same results.
+        initial_act: (P1 [Pa], P2 [Pa], x_v [-]) at t = 0 instead of the holding pressures
+            with the spool centred (Plant.reset).
     """
     plant = Plant(km, sensors, delay_samples=delay_samples, native_plugin=native_plugin)
     ok = isinstance(duration_s, (int, float)) and math.isfinite(duration_s) and 0 < duration_s <= MAX_DURATION_S
@@ -78,7 +81,7 @@ def simulate(
     if n_ticks < 1:
         raise ParameterError(f"duration_s = {duration_s} s is shorter than one sample ({ts} s)")
     with plant:
-        plant.reset(human, n_ticks, seed=seed, q0_rad=q0_rad)
+        plant.reset(human, n_ticks, seed=seed, q0_rad=q0_rad, initial_act=initial_act)
         names = (plant.body_names, plant.site_names) if record_poses else ((), ())
         buf = TrajectoryBuffer.for_run(PlantTruth._fields, controller.diagnostic_names, n_ticks, *names)
         # Bound once: the loop runs every sample.

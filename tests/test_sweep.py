@@ -254,3 +254,47 @@ def test_shared_model_is_reused_until_the_file_changes(tmp_path):
     path.write_text(path.read_text().replace('stiffness="40"', 'stiffness="41"'))
     c = load_model_shared(path, payload_kg=1.0)
     assert c is not a and c.sha256 != a.sha256 and c.mech.interface_stiffness_nm_rad == 41.0
+
+
+def _nominal_file(path: Path, j_kgm2: float = 0.05, beta_pa: float = 2e8) -> Path:
+    """A hand-written identified nominal (schema exo_mj.nominal/1), values away from the paper's."""
+    import json
+
+    est = {"J_kgm2": j_kgm2, "gravity_nm": 3.0, "damping_nms": 0.2, "coulomb_nm": 0.05, "bulk_modulus_pa": beta_pa}
+    doc = {
+        "schema": "exo_mj.nominal/1",
+        "estimates": {k: {"value": v, "ci95": [v, v], "truth": v} for k, v in est.items()},
+    }
+    path.write_text(json.dumps(doc))
+    return path
+
+
+def test_sweep_nominal_file_reaches_runs_ids_and_outputs(tmp_path, capsys):
+    """`exo-mj sweep --nominal FILE`: every run's controller starts from the file's θ̂(0) (the same
+    run as `exo-mj run --nominal`, exactly), results.csv says which nominal, saved runs record
+    controller.nominal_source, and the run ids differ from the paper-nominal sweep's."""
+    import hashlib
+    import json
+
+    nom = _nominal_file(tmp_path / "nominal.json")
+    sha = hashlib.sha256(nom.read_bytes()).hexdigest()
+    cfg = tmp_path / "s.toml"
+    cfg.write_text('[sweep]\nexperiment = "set3"\nduration_s = 0.5\nsave_runs = true\n[grid]\nhuman_seed = [0, 1]\n')
+    out = tmp_path / "out"
+    assert main(["sweep", str(cfg), "--out", str(out), "--workers", "1", "--nominal", str(nom)]) == 0
+    rows = _rows(out)
+    assert [r["nominal_source"] for r in rows] == [sha, sha]
+    saved = json.loads((out / "runs" / rows[0]["run_id"] / "result.json").read_text())["controller"]
+    assert saved["nominal_source"] == {"path": str(nom.resolve()), "sha256": sha}
+    assert saved["nominal"]["bulk_modulus_pa"] == 2e8
+    assert saved["nominal"]["inv_inertia_1_kg_m2"] == pytest.approx(1 / 0.05, rel=1e-12)
+    ref = tmp_path / "ref"
+    assert main(["run", "--experiment", "set3", "--duration", "0.5", "--seed", rows[0]["human_seed"], "--no-rrd",
+                 "--nominal", str(nom), "--out", str(ref)]) == 0  # fmt: skip
+    metrics = json.loads((ref / "result.json").read_text())["metrics"]
+    assert float(rows[0]["f_hm_nrms"]) == metrics["f_hm_nrms"]
+    paper = tmp_path / "paper"
+    assert main(["sweep", str(cfg), "--out", str(paper), "--workers", "1"]) == 0
+    assert {r["nominal_source"] for r in _rows(paper)} == {"paper"}
+    assert not {r["run_id"] for r in rows} & {r["run_id"] for r in _rows(paper)}
+    assert float(_rows(paper)[0]["f_hm_nrms"]) != float(rows[0]["f_hm_nrms"])

@@ -57,10 +57,18 @@ class RunSpec:
     gains: Mapping[str, Any] = field(default_factory=dict)  #: controller overrides by field name
     nominal: str = "baseline"  #: the controller's NominalModel from the "baseline" model or the edited "plant"
     model_sha256: str = ""
+    #: θ̂(0) beliefs of an identified nominal.json (NominalModel overrides; sweep gains still
+    #: override them) and that file's sha256 ("" = the paper's θ̂(0)).
+    beliefs: Mapping[str, float] = field(default_factory=dict)
+    nominal_sha256: str = ""
+    nominal_path: str = ""  #: where that file was read (not part of the id: a copy is the same nominal)
 
     def params(self) -> dict[str, Any]:
         """The run's parameters as one flat dict, the one its id hashes: the run's own, then
-        the plant and controller names sorted, then ``nominal`` and ``model_sha256``."""
+        the plant and controller names sorted, then ``nominal`` and ``model_sha256``, and
+        ``nominal_sha256`` only with an identified nominal file (so that the ids of sweeps with
+        the paper's θ̂(0) stay as they were)."""
+        extra = {"nominal_sha256": self.nominal_sha256} if self.nominal_sha256 else {}
         return {
             "experiment": self.experiment,
             "duration_s": self.duration_s,
@@ -71,15 +79,21 @@ class RunSpec:
             **dict(sorted({**self.plant, **self.gains}.items())),
             "nominal": self.nominal,
             "model_sha256": self.model_sha256,
+            **extra,
         }
+
+    def nominal_source(self) -> Any:
+        """result.json's ``controller.nominal_source``: "paper" or {"path", "sha256"} of the file."""
+        return {"path": self.nominal_path, "sha256": self.nominal_sha256} if self.nominal_sha256 else "paper"
 
     @functools.cached_property
     def run_id(self) -> str:
         return run_id(self.params())
 
     def to_dict(self) -> dict[str, Any]:
-        """``run_id`` followed by :meth:`params` (a results.csv row's parameter cells)."""
-        return {"run_id": self.run_id, **self.params()}
+        """``run_id`` followed by :meth:`params` (a results.csv row's parameter cells) and
+        ``nominal_source``: "paper", or the sha256 of the identified nominal file."""
+        return {"run_id": self.run_id, **self.params(), "nominal_source": self.nominal_sha256 or "paper"}
 
 
 @dataclass(frozen=True)

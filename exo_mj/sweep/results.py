@@ -51,6 +51,7 @@ def result_columns(extra_names: Sequence[str]) -> list[str]:
         *RUN_PARAMS,
         *extra_names,
         "nominal",
+        "nominal_source",
         "model_sha256",
         *METRIC_COLUMNS.values(),
         "wall_time_s",

@@ -8,7 +8,7 @@ import statistics
 import sys
 import time
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -74,6 +74,7 @@ def run_sweep(
     executor: Executor | None = None,
     max_runs: int | None = None,
     log: Callable[[str], None] | None = _stderr,
+    nominal: tuple[dict[str, float], dict[str, str]] | None = None,
 ) -> SweepResult:
     """Run every run of ``cfg`` not yet in ``DIR/results.csv``; append each as it finishes.
 
@@ -87,6 +88,9 @@ def run_sweep(
             dask-jobqueue cluster); run_sweep closes it (a DaskExecutor leaves a Client it was given open).
         max_runs: run at most this many of the missing runs, then stop (for tests and trials).
         log: progress lines ("[12/40] …"); None for silence.
+        nominal: an identified θ̂(0) for every run's controller, as
+            :func:`exo_mj.identify.load_nominal` returns it; its sha256 enters each run id and
+            the ``nominal_source`` column ("paper" without one).
 
     Raises:
         KeyboardInterrupt: after Ctrl-C, once every finished run is recorded (exo_mj.parallel's policy).
@@ -101,6 +105,12 @@ def run_sweep(
     out = prepare_out_dir(out_dir)
     km = load_model(model_path)  # fails early on a bad model; its hash enters the run ids
     runs = cfg.runs(km.sha256)
+    if nominal is not None:
+        beliefs, source = nominal
+        runs = [
+            replace(r, beliefs=dict(beliefs), nominal_sha256=source["sha256"], nominal_path=source["path"])
+            for r in runs
+        ]
     ids = {r.run_id for r in runs}
     t0 = time.perf_counter()
     with DirLock(out):

@@ -65,7 +65,7 @@ def simulate_run(spec: RunSpec, model_path: str | Path | None = None, *, record_
         sensors=sensors,
         interface_stiffness_nm_rad=stiffness,
         hyd_overrides=hyd,
-        gains=dict(spec.gains),
+        gains={**spec.beliefs, **spec.gains},  # an identified θ̂(0), then the sweep's own gains
         nominal_hyd=base.hyd if spec.nominal == "baseline" else None,
         shared_model=True,
     )
@@ -101,7 +101,7 @@ def run_one(spec: RunSpec, model_path: str | None = None, save_dir: str | None =
                     command="sweep",
                     config={**cfg.to_dict(), "sweep_run": spec.to_dict()},
                     km=km,
-                    controller_config=controller.config_dict(),
+                    controller_config={**controller.config_dict(), "nominal_source": spec.nominal_source()},
                     res=res,
                     out_dir=out,
                     sink=RerunSink(),
