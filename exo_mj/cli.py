@@ -7,7 +7,8 @@
     exo-mj sweep   CONFIG.toml --out DIR [--workers N] [--scheduler ADDRESS]
 
 Bad input ends with one line ``exo-mj: error: …`` on stderr and exit code 2; a failed
-(diverged) run exits 1 and an interrupted one 130, both after writing their partial outputs.
+(diverged) run exits 1, one stopped by Ctrl-C 130 and by SIGTERM 143, all after writing their
+partial outputs; outputs that could not be written (a full disk) exit 74 (sysexits EX_IOERR).
 """
 
 from __future__ import annotations
@@ -17,13 +18,16 @@ import json
 import sys
 from pathlib import Path
 
+from . import signals
 from .argtypes import gain as _gain
 from .argtypes import nonneg_int as _nonneg_int
 from .argtypes import pos_float as _pos_float
 from .argtypes import pos_int as _pos_int
-from .experiments import EXPERIMENTS, HIGH_LEVEL_NAMES, HUMAN_MOTIONS, LOW_LEVEL_NAMES
 
+# Only the standard library above: main() installs the stop-signal handlers before anything
+# heavy (numpy, MuJoCo) is imported, so a Ctrl-C during start-up prints no traceback.
 EXIT_CODES = {"completed": 0, "failed": 1, "interrupted": 130}
+EXIT_WRITE_ERROR = 74  #: sysexits.h EX_IOERR: an output could not be written (full disk, I/O error)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -48,6 +52,8 @@ def _add_rerun(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .experiments import EXPERIMENTS, HIGH_LEVEL_NAMES, HUMAN_MOTIONS, LOW_LEVEL_NAMES
+
     ap = _Parser(prog="exo-mj", description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
@@ -125,6 +131,9 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="run on Dask: scheduler address (tcp://host:8786) or scheduler file; pip install -e .[dask]",
     )
+    sw.add_argument(
+        "--allow-large", action="store_true", help="run a sweep of more than 100000 runs (refused otherwise)"
+    )
     sw.add_argument("--nominal", type=Path, default=None, help="controller θ̂(0) from `exo-mj identify` (nominal.json)")
 
     bn = sub.add_parser("bench", help="measure µs per physics step: raw MuJoCo vs plant vs closed loop")
@@ -154,6 +163,9 @@ def _sensors(pairs: list[tuple[str, float]]):
 
 
 def _report(result: dict) -> int:
+    if "write_error" in result["outputs"]:
+        print(f"exo-mj: error: {result['outputs']['write_error']} (result.json says failed)", file=sys.stderr)
+        return EXIT_WRITE_ERROR
     m = result["metrics"]
     print(
         f"{result['status']}: f_hm_nrms = {m['f_hm_nrms']:.4g} N*m*s/rad, f_hm_rms = {m['f_hm_rms']:.4g} N*m, "
@@ -163,6 +175,8 @@ def _report(result: dict) -> int:
         print(f"exo-mj: warning: {w}", file=sys.stderr)
     if result["status"] != "completed":
         print(f"exo-mj: {result['status']}: {result['message']} (partial outputs written)", file=sys.stderr)
+    if result["status"] == "interrupted":
+        return signals.stop_exit_code()
     return EXIT_CODES[result["status"]]
 
 
@@ -176,10 +190,99 @@ def _nominal(path: Path | None):
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The command line.  SIGINT and SIGTERM stop every command the same way (exo_mj.signals);
+    called as a program (``argv`` None), a stop request after the command has finished ends
+    the process at once with the command's exit code."""
+    code = 2
+    started: list[argparse.Namespace] = []
+    try:
+        with signals.handled():
+            code = _main(argv, started)
+    except KeyboardInterrupt:
+        with signals.deferred():
+            print("exo-mj: interrupted", file=sys.stderr)
+            out = started[0].out if started else None
+            if started and started[0].command not in ("run", "replay"):
+                out = None
+            elif not started:  # stopped while the parser was built: read the two words it needs
+                out = _run_out_of(sys.argv[1:] if argv is None else argv)
+            if out is not None:
+                _mark_interrupted(Path(out))
+        code = signals.stop_exit_code()
+    except SystemExit as exc:  # argparse: --help, or a bad argument (exit 2)
+        code = exc.code if isinstance(exc.code, int) else 2
+        if argv is not None:
+            raise
+    if argv is None:
+        signals.exit_on_stop(code)
+    return code
+
+
+def _run_out_of(argv: list[str]) -> str | None:
+    """``--out`` of a ``run`` or ``replay`` command line, read without argparse (None if none)."""
+    if not argv or argv[0] not in ("run", "replay"):
+        return None
+    for i, a in enumerate(argv):
+        if a == "--out" and i + 1 < len(argv):
+            return argv[i + 1]
+        if a.startswith("--out="):
+            return a.split("=", 1)[1]
+    return None
+
+
+def _mark_interrupted(out: Path) -> None:
+    """After a stop request that came before the run's outputs were started (during imports or
+    set-up): if DIR exists and holds an older run, replace its result.json by one that says
+    ``interrupted`` and remove its other files, as the run itself would have done.  Standard
+    library only (the heavy modules may be what was being imported)."""
+    import os
+    import tempfile
+    import time
+
+    if not out.is_dir():
+        return
+    result = out / "result.json"
+    try:
+        import fcntl
+
+        fd = os.open(out / ".exo_mj.lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            return  # another command writes there: not ours to touch
+        try:
+            try:
+                if json.loads(result.read_text()).get("run", {}).get("pid") == os.getpid():
+                    return  # the run's own transaction already wrote its status
+            except (OSError, ValueError, AttributeError):
+                pass
+            doc = {
+                "schema": "exo_mj.result/1",
+                "status": "interrupted",
+                "message": "stopped before the run started; the files of the run that was here before were removed",
+                "run": {"pid": os.getpid(), "stopped_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
+            }
+            tmp = tempfile.NamedTemporaryFile("w", dir=out, prefix=".result.json.", suffix=".tmp", delete=False)
+            with tmp:
+                json.dump(doc, tmp, indent=2, sort_keys=True)
+            os.chmod(tmp.name, 0o644)
+            os.replace(tmp.name, result)
+            for name in ("timeseries.csv", "run.rrd"):
+                (out / name).unlink(missing_ok=True)
+        finally:
+            os.close(fd)
+    except (ImportError, OSError):
+        return
+
+
+def _main(argv: list[str] | None, started: list[argparse.Namespace]) -> int:
     args = build_parser().parse_args(argv)
+    started.append(args)
     from .model import ModelError
+    from .parallel import ClusterError
     from .params import ParameterError
-    from .runner import OutputError
+    from .runner import OutputError, OutputWriteError
 
     try:
         if args.command == "run":
@@ -247,6 +350,7 @@ def main(argv: list[str] | None = None) -> int:
                 workers=args.workers,
                 scheduler=args.scheduler,
                 nominal=_nominal(args.nominal),
+                allow_large=args.allow_large,
             )
             print(res.summary())
             return res.exit_code
@@ -255,6 +359,7 @@ def main(argv: list[str] | None = None) -> int:
             from .runner import prepare_out_dir
 
             if args.json:
+                _check_json_path(args.json)
                 prepare_out_dir(args.json.resolve().parent)
             out = run_bench(model_path=args.model, seconds=args.seconds)
             width = max(map(len, out))
@@ -263,15 +368,28 @@ def main(argv: list[str] | None = None) -> int:
             for line in target_lines(out):
                 print(line)
             if args.json:
-                args.json.write_text(json.dumps(out, indent=2, sort_keys=True))
+                from .files import atomic_write_text
+
+                atomic_write_text(args.json, json.dumps(out, indent=2, sort_keys=True))
             return 0
+    except OutputWriteError as exc:
+        print(f"exo-mj: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return EXIT_WRITE_ERROR
+    except ClusterError as exc:
+        print(f"exo-mj: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 1
     except (ModelError, ParameterError, OutputError, ValueError) as exc:  # ValueError: bad controller override
         print(f"exo-mj: error: {' '.join(str(exc).split())}", file=sys.stderr)  # one line
         return 2
-    except KeyboardInterrupt:
-        print("exo-mj: interrupted", file=sys.stderr)
-        return 130
     return 2  # pragma: no cover - argparse guarantees a command
+
+
+def _check_json_path(path: Path) -> None:
+    """``bench --json PATH`` must name a file, checked before the bench runs."""
+    from .runner import OutputError
+
+    if path.is_dir():
+        raise OutputError(f"--json {path} is a directory; give a file path, e.g. {path / 'bench.json'}")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -95,3 +95,63 @@ def to_json_types(value: Any) -> Any:
         name = getattr(value, "__qualname__", None)
         return f"{value.__module__}.{name}" if name else repr(value)
     return value
+
+
+def temp_sibling(path: str | Path) -> Path:
+    """A new, empty temporary file beside ``path`` (same directory, so same file system) whose
+    name starts with a dot and ends in ``.tmp``: never mistaken for ``path`` itself."""
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    return Path(tmp)
+
+
+def move_into_place(tmp: str | Path, path: str | Path) -> None:
+    """Rename the complete file ``tmp`` over ``path`` (atomic), with an ordinary file's
+    permissions, and make the rename durable."""
+    os.chmod(tmp, _default_mode())
+    os.replace(tmp, path)
+    _fsync_dir(Path(path).parent)
+
+
+LOCK_NAME = ".exo_mj.lock"
+
+
+class DirLockedError(OSError):
+    """Another exo-mj process holds the directory's lock."""
+
+
+class DirLock:
+    """An exclusive, non-blocking ``flock`` on ``DIR/.exo_mj.lock`` for as long as the block runs.
+
+    Every command that writes into a directory (run, replay, table1, sweep, identify, a sweep's
+    saved run) takes it, so two of them can never write into one directory at once.  The
+    kernel drops the lock when the process dies, however it dies; the file itself stays (an
+    unlinked lock file could be locked twice).
+    """
+
+    def __init__(self, directory: str | Path) -> None:
+        self.path = Path(directory) / LOCK_NAME
+        self._fd: int | None = None
+
+    def __enter__(self) -> DirLock:
+        self._fd = os.open(self.path, os.O_RDWR | os.O_CREAT, _default_mode())
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - not POSIX
+            return self
+        try:
+            fcntl.flock(self._fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(self._fd)
+            self._fd = None
+            raise DirLockedError(
+                f"another exo-mj command is writing to {self.path.parent} (it holds {self.path}); "
+                "wait for it or choose another --out"
+            ) from None
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._fd is not None:
+            os.close(self._fd)
+            self._fd = None

@@ -23,9 +23,12 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import signal
+import sys
+import time
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import ProcessPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor
 from concurrent.futures import as_completed as _futures_as_completed
+from concurrent.futures import wait as _futures_wait
 from pathlib import Path
 from typing import Any, Protocol, TypeVar
 
@@ -46,6 +49,14 @@ class Executor(Protocol):
 
     def as_completed(self, futures: Iterable[Any]) -> Iterator[Any]:
         """The futures in the order they finish."""
+        ...
+
+    def wait_any(self, futures: list[Any]) -> list[Any]:
+        """Block until at least one of ``futures`` is done; return those that are done."""
+        ...
+
+    def capacity(self) -> int:
+        """How many jobs :func:`run_jobs` keeps submitted at once (a few per worker)."""
         ...
 
     def interrupt(self, futures: Iterable[Any]) -> Iterator[Any]:
@@ -71,6 +82,7 @@ def run_jobs(
     jobs: Iterable[tuple[K, tuple]],
     on_result: Callable[[K, Any], None],
     on_error: Callable[[K, BaseException], None] | None = None,
+    max_pending: int | None = None,
 ) -> None:
     """Run ``fn(*args)`` for each ``(key, args)`` of ``jobs`` on ``executor``.
 
@@ -79,13 +91,16 @@ def run_jobs(
     KeyboardInterrupt to stop the batch.  On Ctrl-C the module's policy applies and
     KeyboardInterrupt is raised once every interrupted job's result has been handed to
     ``on_result``.  The executor stays open: its owner closes it.
+
+    Submission is bounded: at most ``max_pending`` jobs (default ``executor.capacity()``, a
+    few per worker) are submitted and not yet handed back at any time, and ``jobs`` is read
+    lazily, so memory does not grow with the number of jobs.
     """
-    futures: dict[Any, K] = {}
-    delivered: set[Any] = set()
+    cap = max(1, int(max_pending if max_pending is not None else executor.capacity()))
+    futures: dict[Any, K] = {}  # submitted and not yet handed to a callback
 
     def deliver(fut: Any, stopping: bool) -> None:
-        delivered.add(fut)
-        key = futures[fut]
+        key = futures.pop(fut)
         try:
             value = fut.result()
         except KeyboardInterrupt:
@@ -107,20 +122,30 @@ def run_jobs(
         except KeyboardInterrupt:
             pass  # already stopping
 
+    it = iter(jobs)
+    more = True
     try:
-        for key, args in jobs:
-            futures[executor.submit(fn, *args)] = key
-        for fut in executor.as_completed(list(futures)):
-            deliver(fut, stopping=False)
+        while True:
+            while more and len(futures) < cap:
+                job = next(it, None)
+                if job is None:
+                    more = False
+                    break
+                key, args = job
+                futures[executor.submit(fn, *args)] = key
+            if not futures:
+                break
+            for fut in executor.wait_any(list(futures)):
+                deliver(fut, stopping=False)
     except KeyboardInterrupt:
-        pending = [f for f in futures if f not in delivered]
+        pending = list(futures)
         try:
             for fut in executor.interrupt(pending):
                 deliver(fut, stopping=True)
         except KeyboardInterrupt:  # a second Ctrl-C: do not wait any longer
             executor.close(cancel=True)
             for fut in pending:
-                if fut not in delivered and fut.done():
+                if fut in futures and fut.done():
                     deliver(fut, stopping=True)
         raise
 
@@ -152,31 +177,73 @@ def single_threaded_workers() -> None:
 _stop_event: Any = None  # in a local worker: set by the parent when the batch is interrupted
 
 
-def _init_worker(stop: Any) -> None:
-    """Worker initializer: SIGINT is ignored except while a job runs (see :func:`_call`)."""
+#: How often a worker without a parent-death signal (not Linux) checks that its parent lives [s].
+PARENT_WATCH_S = 1.0
+
+
+def _die_with_parent(parent_pid: int) -> None:
+    """End this worker when the parent process dies, however it dies (kill -9 included).
+
+    Linux: prctl(PR_SET_PDEATHSIG, SIGKILL) asks the kernel to send SIGKILL when the parent
+    exits; elsewhere a daemon thread polls os.getppid() every PARENT_WATCH_S.  Either way,
+    a parent that died before this call is seen at once (the worker is re-parented).
+    """
+    armed = False
+    if sys.platform.startswith("linux"):
+        try:
+            import ctypes
+
+            libc = ctypes.CDLL(None, use_errno=True)
+            PR_SET_PDEATHSIG = 1  # <linux/prctl.h>
+            armed = libc.prctl(PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) == 0
+        except (OSError, AttributeError):
+            armed = False
+    if os.getppid() != parent_pid:
+        os._exit(1)
+    if not armed:
+        import threading
+
+        def watch() -> None:
+            while os.getppid() == parent_pid:
+                time.sleep(PARENT_WATCH_S)
+            os._exit(1)
+
+        threading.Thread(target=watch, name="exo-mj-parent-watch", daemon=True).start()
+
+
+def _init_worker(stop: Any, parent_pid: int | None = None) -> None:
+    """Worker initializer: dies with its parent (:func:`_die_with_parent`); SIGINT and SIGTERM
+    are ignored except while a job runs (see :func:`_call`)."""
     global _stop_event
+    if parent_pid is not None:
+        _die_with_parent(parent_pid)
     _stop_event = stop
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
     if hasattr(signal, "pthread_sigmask"):  # started with SIGINT blocked by LocalExecutor.submit
-        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
 
 
 def _interrupt_once(signum: int, frame: Any) -> None:
-    """A job's SIGINT handler: one KeyboardInterrupt, later ones ignored (a terminal's Ctrl-C
-    and the parent's forwarded one may both arrive while the job writes its partial result)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    """A job's SIGINT/SIGTERM handler: one KeyboardInterrupt, later ones ignored (a terminal's
+    Ctrl-C, a scheduler's SIGTERM to the whole process group and the parent's forwarded SIGINT
+    may all arrive while the job writes its partial result)."""
+    for s in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(s, signal.SIG_IGN)
     raise KeyboardInterrupt
 
 
 def _call(fn: Callable, args: tuple) -> Any:
-    """Run one job in a local worker, interruptible by SIGINT."""
-    signal.signal(signal.SIGINT, _interrupt_once)  # before the check: a SIGINT sent after it is seen
+    """Run one job in a local worker, interruptible by SIGINT and SIGTERM."""
+    for s in (signal.SIGINT, signal.SIGTERM):  # before the check: a signal sent after it is seen
+        signal.signal(s, _interrupt_once)
     try:
         if _stop_event is not None and _stop_event.is_set():
             raise KeyboardInterrupt  # the batch was interrupted before this job started
         return fn(*args)
     finally:
-        signal.signal(signal.SIGINT, signal.SIG_IGN)
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, signal.SIG_IGN)
 
 
 class LocalExecutor:
@@ -189,7 +256,7 @@ class LocalExecutor:
         ctx = mp.get_context("spawn")
         self._stop = ctx.Event()
         self._pool = ProcessPoolExecutor(
-            max_workers=self.workers, mp_context=ctx, initializer=_init_worker, initargs=(self._stop,)
+            max_workers=self.workers, mp_context=ctx, initializer=_init_worker, initargs=(self._stop, os.getpid())
         )
         self._procs: dict[int, Any] = {}  # every worker seen; the pool forgets them on shutdown
 
@@ -207,7 +274,7 @@ class LocalExecutor:
     def submit(self, fn: Callable, /, *args: Any) -> Any:
         if not hasattr(signal, "pthread_sigmask"):  # pragma: no cover - not POSIX
             return self._pool.submit(_call, fn, args)
-        old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})  # submit may start a worker
+        old = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT, signal.SIGTERM})  # submit may start a worker
         try:
             return self._pool.submit(_call, fn, args)
         finally:
@@ -215,6 +282,13 @@ class LocalExecutor:
 
     def as_completed(self, futures: Iterable[Any]) -> Iterator[Any]:
         return _futures_as_completed(list(futures))
+
+    def wait_any(self, futures: list[Any]) -> list[Any]:
+        done, _ = _futures_wait(futures, return_when=FIRST_COMPLETED)
+        return [f for f in futures if f in done]  # submission order among the finished
+
+    def capacity(self) -> int:
+        return 2 * self.workers  # one running and one queued per worker: no worker idles
 
     def interrupt(self, futures: Iterable[Any]) -> Iterator[Any]:
         self._stop.set()
@@ -239,7 +313,7 @@ class LocalExecutor:
             procs = self._processes()
             self._pool.shutdown(wait=False, cancel_futures=True)
             for p in procs:
-                p.terminate()
+                p.kill()  # workers ignore SIGTERM between jobs
             for p in procs:
                 p.join(timeout=10)
         self._pool.shutdown(wait=True)
@@ -249,6 +323,55 @@ class LocalExecutor:
 
 
 # --------------------------------------------------------------------------- Dask
+
+#: A Dask sweep stops when the cluster has had no workers this long while jobs wait [s].
+NO_WORKERS_TIMEOUT_S = 60.0
+#: How often it checks [s].
+DASK_POLL_S = 1.0
+#: How long a tcp:// scheduler address may take to accept a connection before the Client is made [s].
+SCHEDULER_CONNECT_TIMEOUT_S = 5.0
+
+
+class ClusterError(RuntimeError):
+    """The Dask cluster cannot run the jobs (no workers for NO_WORKERS_TIMEOUT_S)."""
+
+
+def _scheduler_address(addr: str) -> str:
+    """The scheduler address of ``addr``: itself (``tcp://host:port`` or ``host:port``), or the
+    ``address`` of a scheduler file (JSON, written by ``dask scheduler --scheduler-file``);
+    ParameterError for anything else, before a Client is made."""
+    import json
+    import re
+
+    p = Path(addr)
+    if p.exists():
+        try:
+            doc = json.loads(p.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+            raise ParameterError(f"scheduler file {p} is not JSON: {' '.join(str(exc).split())}") from None
+        if not isinstance(doc, dict) or not isinstance(doc.get("address"), str):
+            raise ParameterError(
+                f'scheduler file {p} has no "address" string (write it with dask scheduler --scheduler-file)'
+            )
+        addr = doc["address"]
+    if not re.fullmatch(r"([a-z][a-z0-9+]*://)?[^\s/:]+:\d{1,5}", addr):
+        raise ParameterError(f"--scheduler {addr!r} is neither a scheduler file nor an address like tcp://host:8786")
+    return addr
+
+
+def _check_reachable(addr: str) -> None:
+    """ParameterError if a tcp:// (or bare host:port) scheduler does not accept a connection."""
+    import socket
+
+    proto, _, rest = addr.rpartition("://")
+    if proto not in ("", "tcp"):
+        return  # tls://, ucx://, inproc://: left to Dask
+    host, _, port = rest.rpartition(":")
+    try:
+        with socket.create_connection((host, int(port)), timeout=SCHEDULER_CONNECT_TIMEOUT_S):
+            pass
+    except OSError as exc:
+        raise ParameterError(f"cannot connect to the Dask scheduler {addr!r}: {exc.strerror or exc}") from None
 
 
 class DaskExecutor:
@@ -268,10 +391,10 @@ class DaskExecutor:
         if isinstance(scheduler, distributed.Client):
             self.client, self._owned = scheduler, False
         else:
-            addr = str(scheduler)
-            kw = {"scheduler_file": addr} if Path(addr).is_file() else {"address": addr}
+            addr = _scheduler_address(str(scheduler))
+            _check_reachable(addr)
             try:
-                self.client = distributed.Client(**kw, timeout="10s", set_as_default=False)
+                self.client = distributed.Client(address=addr, timeout="10s", set_as_default=False)
             except (OSError, TimeoutError, ValueError) as exc:
                 raise ParameterError(f"cannot connect to the Dask scheduler {addr!r}: {exc}") from None
             self._owned = True
@@ -289,6 +412,39 @@ class DaskExecutor:
 
     def as_completed(self, futures: Iterable[Any]) -> Iterator[Any]:
         return self._distributed.as_completed(list(futures), loop=self.client.loop)
+
+    def _workers(self) -> dict[str, Any]:
+        return self.client.scheduler_info().get("workers", {})
+
+    def capacity(self) -> int:
+        try:
+            threads = sum(int(w.get("nthreads", 1)) for w in self._workers().values())
+        except Exception:  # the scheduler did not answer: a modest batch
+            threads = 0
+        return max(8, 2 * threads)
+
+    def wait_any(self, futures: list[Any]) -> list[Any]:
+        """As the protocol says; raises ClusterError once the cluster has had no workers for
+        NO_WORKERS_TIMEOUT_S while jobs wait (Dask itself would wait for ever)."""
+        idle_since = None
+        next_check = time.monotonic() + DASK_POLL_S
+        while True:
+            done = [f for f in futures if f.done()]
+            if done:
+                return done
+            time.sleep(0.02)  # a Client has no wait-with-timeout that works without being the default
+            if time.monotonic() < next_check:
+                continue
+            next_check = time.monotonic() + DASK_POLL_S
+            if self._workers():
+                idle_since = None
+            elif idle_since is None:
+                idle_since = time.monotonic()
+            elif time.monotonic() - idle_since > NO_WORKERS_TIMEOUT_S:
+                raise ClusterError(
+                    f"the Dask cluster at {self.client.scheduler.address} has had no workers for "
+                    f"{NO_WORKERS_TIMEOUT_S:g} s; start workers (dask worker ADDRESS) or run without --scheduler"
+                )
 
     def interrupt(self, futures: Iterable[Any]) -> Iterator[Any]:
         futures = list(futures)

@@ -324,8 +324,13 @@ def log_trajectory(
     app_id: str = "exo_mj",
     recording_name: str | None = None,
     scene: Scene | None = None,
+    flush_timeout_s: float | None = None,
 ) -> None:
     """Send a finished run to Rerun: a .rrd file, a spawned viewer, or a running viewer.
+
+    ``flush_timeout_s``: the longest wait for a viewer to take the data
+    (``RecordingStream.flush(timeout_sec=…)``; None: until it is delivered, right for a file);
+    Rerun raises RuntimeError when it cannot deliver in that time.
 
     Exactly one of ``rrd_path``, ``spawn`` and ``connect_url`` (e.g.
     ``"rerun+http://127.0.0.1:9876/proxy"``) must be given. Each call uses its own
@@ -359,7 +364,10 @@ def log_trajectory(
         index = _time_index(traj.t_s)
         _send_scalars(rec, traj, index)
         _send_scene(rec, traj, scene, index)
-        rec.flush()
+        if flush_timeout_s is None:
+            rec.flush()
+        else:
+            rec.flush(timeout_sec=flush_timeout_s)
     finally:
         if rrd_path is not None:  # closes the file and writes its footer
             rec.disconnect()

@@ -8,9 +8,10 @@ from pathlib import Path
 from typing import Any
 
 from .experiments import TABLE1, Table1Row, configure
+from .files import DirLock, DirLockedError, atomic_write_text
 from .parallel import LocalExecutor, check_workers, run_jobs
 from .record import write_result_json
-from .runner import RerunSink, prepare_out_dir, run_experiment
+from .runner import OutputError, RerunSink, prepare_out_dir, run_experiment
 
 
 def _run_row(
@@ -85,8 +86,28 @@ def run_table1(
     partial runs; table1.json (``"interrupted": true``) and table1.md list every row that
     returned, and KeyboardInterrupt is raised again.
     """
-    out = prepare_out_dir(out_dir)
     n = check_workers(workers or None)
+    out = prepare_out_dir(out_dir)
+    try:
+        with DirLock(out):  # each row's directory is locked by its own run
+            return _run_rows(out, n, model_path, duration_s, seed, nominal)
+    except DirLockedError as exc:
+        raise OutputError(str(exc)) from None
+
+
+def _clear_older(out: Path) -> None:
+    """Remove an older table's files, so none can be mistaken for this one's (a row that does
+    not run this time, after Ctrl-C, leaves no file of the older table behind)."""
+    write_result_json(out / "table1.json", {"rows": [], "interrupted": False, "status": "running"})
+    (out / "table1.md").unlink(missing_ok=True)
+    for row in TABLE1:
+        (out / f"{row.key}.rrd").unlink(missing_ok=True)
+        for name in ("result.json", "timeseries.csv"):
+            (out / row.key / name).unlink(missing_ok=True)
+
+
+def _run_rows(out: Path, n: int, model_path, duration_s, seed, nominal) -> dict[str, Any]:
+    _clear_older(out)
     t0 = time.perf_counter()
     done: dict[str, dict] = {}
     interrupted = False
@@ -109,7 +130,7 @@ def run_table1(
     rows = [done[r.key] for r in TABLE1 if r.key in done]
     table = {"rows": rows, "interrupted": interrupted, "wall_time_s": time.perf_counter() - t0}
     write_result_json(out / "table1.json", table)
-    (out / "table1.md").write_text(render_markdown(rows))
+    atomic_write_text(out / "table1.md", render_markdown(rows))
     if interrupted:
         raise KeyboardInterrupt
     return table

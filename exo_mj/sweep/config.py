@@ -32,6 +32,10 @@ from .names import (
     plant_names,
 )
 
+#: Largest sweep run without --allow-large: the run list (about 1 kB per run) and the ids of
+#: results.csv stay in memory, so 100 000 runs take about 100 MB before the first one starts.
+MAX_RUNS = 100_000
+
 _SWEEP_KEYS = ("experiment", "duration_s", "mode", "samples", "seed", "nominal", "save_runs")
 _SECTIONS = ("sweep", "grid", "random", "fixed")
 _NOMINAL = ("baseline", "plant")
@@ -139,6 +143,11 @@ class SweepConfig:
     def extra_names(self) -> list[str]:
         """Plant and controller names the sweep sets (the results.csv columns beyond the run's own)."""
         return sorted((set(self.fixed) | set(self.grid) | set(self.random)) - set(RUN_PARAMS))
+
+    def size(self) -> int:
+        """The number of runs :meth:`runs` expands to before duplicates merge (computed, not built)."""
+        n = math.prod(len(v) for v in self.grid.values())
+        return n * self.samples if self.mode == "random" else n
 
     def runs(self, model_sha256: str) -> list[RunSpec]:
         """Every run, in submission order (duplicates merged).

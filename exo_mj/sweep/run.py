@@ -14,10 +14,10 @@ from typing import Any
 
 from ..parallel import Executor, check_executor_args, make_executor, run_jobs
 from ..params import ParameterError
-from ..runner import prepare_out_dir
-from .config import RunSpec, SweepConfig
+from ..runner import OutputWriteError, prepare_out_dir
+from .config import MAX_RUNS, RunSpec, SweepConfig
 from .names import controller_label
-from .results import FINISHED, RESULTS_CSV, DirLock, ResultsFile, result_columns
+from .results import FINISHED, OUTPUT_ERROR, RESULTS_CSV, DirLock, ResultsFile, result_columns
 from .worker import run_one
 
 
@@ -75,6 +75,7 @@ def run_sweep(
     max_runs: int | None = None,
     log: Callable[[str], None] | None = _stderr,
     nominal: tuple[dict[str, float], dict[str, str]] | None = None,
+    allow_large: bool = False,
 ) -> SweepResult:
     """Run every run of ``cfg`` not yet in ``DIR/results.csv``; append each as it finishes.
 
@@ -91,6 +92,8 @@ def run_sweep(
         nominal: an identified θ̂(0) for every run's controller, as
             :func:`exo_mj.identify.load_nominal` returns it; its sha256 enters each run id and
             the ``nominal_source`` column ("paper" without one).
+        allow_large: run a sweep of more than MAX_RUNS runs (refused otherwise, before anything
+            is built: its run list alone would take about 1 kB per run).
 
     Raises:
         KeyboardInterrupt: after Ctrl-C, once every finished run is recorded (exo_mj.parallel's policy).
@@ -102,6 +105,11 @@ def run_sweep(
         raise ParameterError("give an executor, or workers / scheduler, not both")
     if executor is None:
         check_executor_args(workers, scheduler)
+    if cfg.size() > MAX_RUNS and not allow_large:
+        raise ParameterError(
+            f"{cfg.source}: the sweep has {cfg.size():,} runs, more than {MAX_RUNS:,}; "
+            "pass --allow-large to run it anyway (about 1 kB of memory per run before the first starts)"
+        )
     out = prepare_out_dir(out_dir)
     km = load_model(model_path)  # fails early on a bad model; its hash enters the run ids
     runs = cfg.runs(km.sha256)
@@ -177,6 +185,8 @@ def _execute(
         )
 
     def on_result(rid: str, row: dict) -> None:
+        if row["status"] == OUTPUT_ERROR:  # a full disk is not the run's fault: stop, redo on resume
+            raise OutputWriteError(f"sweep stopped: run {rid} could not save its files: {row['error']}")
         if row["status"] not in FINISHED:  # "interrupted": Ctrl-C reached the workers
             raise KeyboardInterrupt
         record(by_id[rid], row)
@@ -197,8 +207,10 @@ def _execute(
         ex.close(cancel=True)
         log(f"sweep: interrupted; {skipped + len(ran)} of {total} runs are in results.csv — run again to resume")
         raise
-    except BaseException:
+    except BaseException as exc:
         ex.close(cancel=True)
+        if isinstance(exc, OutputWriteError):
+            log(f"sweep: stopped; {skipped + len(ran)} of {total} runs are in results.csv — free space and run again")
         raise
     ex.close()
     return lost

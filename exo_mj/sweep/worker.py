@@ -19,10 +19,10 @@ from ..experiments import build_experiment, configure
 from ..metrics import run_metrics
 from ..model import load_model_shared
 from ..params import SensorParams
-from ..runner import RerunSink, write_outputs
+from ..runner import RerunSink, RunOutputs, write_outputs
 from ..sim import simulate
 from .config import RunSpec
-from .results import METRIC_COLUMNS
+from .results import METRIC_COLUMNS, OUTPUT_ERROR
 
 # MuJoCo's actuator callbacks are process-global (HydraulicPlugin allows one at a time), so
 # runs that share a process (a Dask worker with several threads) take turns.
@@ -84,8 +84,10 @@ def simulate_run(spec: RunSpec, model_path: str | Path | None = None, *, record_
 def run_one(spec: RunSpec, model_path: str | None = None, save_dir: str | None = None) -> dict[str, Any]:
     """One sweep run, in a worker: never raises for a bad run, returns its results.csv row.
 
-    Status is "completed", "failed" (an exception, or the plant diverged; ``error`` says why)
-    or "interrupted" (Ctrl-C reached the worker; not recorded, so the run is redone on resume).
+    Status is "completed", "failed" (an exception, or the plant diverged; ``error`` says why),
+    "interrupted" (Ctrl-C reached the worker; not recorded, so the run is redone on resume) or
+    "output_error" (its saved files could not be written, e.g. a full disk: the sweep stops
+    and the run is redone on resume, never recorded as failed).
     ``save_dir``: also write ``save_dir/<run_id>/{result.json,timeseries.csv,run.rrd}``.
     """
     row: dict[str, Any] = {"run_id": spec.run_id, "status": "failed", "error": "", "wall_time_s": math.nan}
@@ -96,21 +98,27 @@ def run_one(spec: RunSpec, model_path: str | None = None, save_dir: str | None =
             status, message = res.status, res.message
             if save_dir is not None and status != "interrupted":
                 out = Path(save_dir) / spec.run_id
-                out.mkdir(parents=True, exist_ok=True)
-                payload = write_outputs(
-                    command="sweep",
-                    config={**cfg.to_dict(), "sweep_run": spec.to_dict()},
-                    km=km,
-                    controller_config={**controller.config_dict(), "nominal_source": spec.nominal_source()},
-                    res=res,
-                    out_dir=out,
-                    sink=RerunSink(),
-                    recording_name=f"sweep {spec.run_id}",
-                )
+                config = {**cfg.to_dict(), "sweep_run": spec.to_dict()}
+                with RunOutputs(out, RerunSink(), "sweep", config) as outs:
+                    payload = write_outputs(
+                        command="sweep",
+                        config=config,
+                        km=km,
+                        controller_config={**controller.config_dict(), "nominal_source": spec.nominal_source()},
+                        res=res,
+                        out_dir=out,
+                        sink=RerunSink(),
+                        recording_name=f"sweep {spec.run_id}",
+                        outputs=outs,
+                    )
                 status, message = payload["status"], payload["message"]
+                if "write_error" in payload["outputs"]:
+                    status = OUTPUT_ERROR
         metrics = run_metrics(res.trajectory, km.hyd.valve_limit, km.hyd.cavitation_pa, km.q_range_rad)
         row.update({METRIC_COLUMNS[k]: v for k, v in metrics.items() if k in METRIC_COLUMNS})
         row.update(status=status, error="" if status == "completed" else message, wall_time_s=res.wall_time_s)
+    except OSError as exc:  # the run's own files could not be written (a full disk): not the run's fault
+        row.update(status=OUTPUT_ERROR, error=f"{type(exc).__name__}: {exc}", wall_time_s=time.perf_counter() - t0)
     except Exception as exc:  # a bad value for this run: record it, the sweep goes on
         row.update(error=f"{type(exc).__name__}: {exc}", wall_time_s=time.perf_counter() - t0)
     row["error"] = " ".join(str(row["error"]).split())  # one line
