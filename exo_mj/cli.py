@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -215,6 +216,13 @@ def main(argv: list[str] | None = None) -> int:
             raise
     if argv is None:
         signals.exit_on_stop(code)
+        if code > 128:
+            # Stopped by a signal; the files are complete and fsync'ed.  Leave now: a Ctrl-C that
+            # landed in an extension module's start-up code makes CPython re-kill itself with
+            # SIGINT at exit (status -2) even though it was handled.
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(code)
     return code
 
 

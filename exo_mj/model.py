@@ -27,7 +27,7 @@ import numpy as np
 
 from . import jit
 from .hydraulics import HydraulicPlugin, PluginIds
-from .params import HYD_NUMERIC_FIELDS, HydraulicParams, ParameterError
+from .params import HYD_NUMERIC_FIELDS, MAX_PAYLOAD_KG, HydraulicParams, ParameterError
 from .rig import DATASHEET_NUMERIC_FIELDS, DERIVED_NUMERICS, ValveDatasheet, oil_column_mode, valve_figures
 
 DEFAULT_MODEL_PATH = Path(__file__).resolve().parent / "data" / "knee_exo.xml"
@@ -290,8 +290,8 @@ def load_model(
     spec, p, sha = load_spec(path)
     edits: dict[str, Any] = {}
     if payload_kg is not None:
-        if not (isinstance(payload_kg, (int, float)) and math.isfinite(payload_kg) and payload_kg >= 0.0):
-            raise ParameterError(f"payload_kg = {payload_kg!r} is invalid; it must be a finite mass >= 0 kg")
+        if not (isinstance(payload_kg, (int, float)) and 0.0 <= payload_kg <= MAX_PAYLOAD_KG):
+            raise ParameterError(f"payload_kg = {payload_kg!r} is invalid; valid range is [0, {MAX_PAYLOAD_KG:g}] kg")
         body = spec.body("payload")
         if body is None:
             raise ModelError(f"model {p} has no body named 'payload' to carry the payload")
@@ -399,6 +399,9 @@ def validate(model: mujoco.MjModel, path: Path, sha: str, edits: dict[str, Any])
             "(the interaction torque is taken as K*(q_h - q))"
         )
     _check_hmi_coupling(model, knee, human, hmi)
+    k_hmi = float(np.ravel(model.tendon_stiffness)[hmi])
+    if not (math.isfinite(k_hmi) and k_hmi >= 0.0):  # the same range as --interface-stiffness edits
+        raise ModelError(f"tendon 'hmi' stiffness = {k_hmi!r} N*m/rad is invalid; it must be finite and >= 0")
     hyd = hydraulics_from_model(model)
     lo, hi = (float(x) for x in model.jnt_range[knee])
     if not model.jnt_limited[knee]:

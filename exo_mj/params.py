@@ -22,6 +22,16 @@ class ParameterError(ValueError):
 #: Longest run the simulator accepts [s].
 MAX_DURATION_S = 3600.0
 
+#: Heaviest payload accepted [kg]: an order of magnitude above what the default cylinder can
+#: hold at the shank, so any rig a user models fits, while a typo (1e300) is refused before
+#: MuJoCo turns it into NaN.
+MAX_PAYLOAD_KG = 200.0
+
+#: Coarsest MuJoCo timestep the plant's accuracy tests cover [s] (tests/test_plant.py compares
+#: the plant with a Radau solution of Eq. 1 at 0.25 ms and 0.5 ms); a model with a coarser
+#: <option timestep> runs, with a warning in result.json.
+TESTED_TIMESTEP_MAX_S = 5e-4
+
 
 def chamber_volumes(
     q_rad: float, moment_arm_m: float, area_1_m2: float, area_2_m2: float, volume_1_m3: float, volume_2_m3: float
@@ -52,8 +62,10 @@ class Range:
         return self.lo <= x <= self.hi
 
     def describe(self) -> str:
+        """The interval in mathematical notation; an unbounded side is open (inf is not a value)."""
         left = "(" if self.lo_open else "["
-        return f"{left}{self.lo:g}, {self.hi:g}]"
+        right = ")" if self.hi == math.inf else "]"
+        return f"{left}{self.lo:g}, {self.hi:g}{right}"
 
 
 def _check(record: Any, ranges: dict[str, Range]) -> None:

@@ -36,7 +36,7 @@ from .files import LOCK_NAME, DirLock, DirLockedError, move_into_place, temp_sib
 from .human import Hold
 from .metrics import run_metrics
 from .model import BODY_NAMES, KneeExoModel, load_model
-from .params import ParameterError, SensorParams
+from .params import TESTED_TIMESTEP_MAX_S, ParameterError, SensorParams
 from .sim import SimResult, simulate, substeps_per_sample
 
 SCHEMA = "exo_mj.result/1"
@@ -284,6 +284,11 @@ def write_outputs(
     rrd_info = sink.describe(out_dir)
     metrics = run_metrics(traj, km.hyd.valve_limit, km.hyd.cavitation_pa, km.q_range_rad)
     warnings = plausibility_warnings(metrics)
+    if km.dt_s > TESTED_TIMESTEP_MAX_S:
+        warnings.append(
+            f"the model's timestep {km.dt_s:g} s is coarser than the {TESTED_TIMESTEP_MAX_S:g} s that the "
+            "plant's accuracy tests cover; results may be inaccurate"
+        )
     write_error = None
     with signals.deferred() as arrived:
         try:
