@@ -354,6 +354,9 @@ def _scheduler_address(addr: str) -> str:
                 f'scheduler file {p} has no "address" string (write it with dask scheduler --scheduler-file)'
             )
         addr = doc["address"]
+    proto, sep, _ = addr.partition("://")
+    if sep and proto not in ("tcp", "") and re.fullmatch(r"[a-z][a-z0-9+]*", proto):
+        return addr  # tls://, ucx://, inproc://: Dask's own address forms
     if not re.fullmatch(r"([a-z][a-z0-9+]*://)?[^\s/:]+:\d{1,5}", addr):
         raise ParameterError(f"--scheduler {addr!r} is neither a scheduler file nor an address like tcp://host:8786")
     return addr

@@ -1,0 +1,309 @@
+"""Fault injection on sweeps: a torn results.csv row, a full disk (on a run's saved files and on
+results.csv), workers after kill -9 of the parent, bounded submission, huge grids, a Dask
+cluster without workers, bad scheduler addresses, SIGTERM."""
+
+from __future__ import annotations
+
+import csv
+import errno
+import os
+import signal
+import subprocess
+import sys
+import time
+from concurrent.futures import Future
+from pathlib import Path
+
+import pytest
+
+import exo_mj.parallel as parallel
+import exo_mj.sweep.results as results_mod
+from exo_mj.cli import EXIT_WRITE_ERROR, main
+from exo_mj.params import ParameterError
+from exo_mj.runner import OutputWriteError
+from exo_mj.sweep import RESULTS_CSV, parse_sweep, run_sweep
+
+PY = [sys.executable, "-m", "exo_mj.cli"]
+
+
+def _rows(out: Path) -> list[dict[str, str]]:
+    with (out / RESULTS_CSV).open(newline="") as fh:
+        return list(csv.DictReader(fh))
+
+
+def _cfg(n: int, duration_s: float = 0.3, save_runs: bool = False):
+    return parse_sweep(
+        {
+            "sweep": {"experiment": "set3", "duration_s": duration_s, "save_runs": save_runs},
+            "grid": {"human_seed": list(range(n))},
+        }  # fmt: skip
+    )
+
+
+class InlineExecutor:
+    """The Executor protocol, running each job at submit in this process (so that a test can
+    monkeypatch what the job calls); records the most jobs ever pending at once."""
+
+    def __init__(self) -> None:
+        self.pending: set[Future] = set()
+        self.max_pending = 0
+        self.cap = 3
+
+    def submit(self, fn, /, *args):
+        fut: Future = Future()
+        try:
+            fut.set_result(fn(*args))
+        except BaseException as exc:
+            fut.set_exception(exc)
+        self.pending.add(fut)
+        self.max_pending = max(self.max_pending, len(self.pending))
+        return fut
+
+    def wait_any(self, futures):
+        done = [f for f in futures if f.done()]
+        self.pending -= set(done)
+        return done
+
+    def as_completed(self, futures):
+        return iter(list(futures))
+
+    def capacity(self) -> int:
+        return self.cap
+
+    def interrupt(self, futures):
+        return iter(list(futures))
+
+    def run_fault(self, exc) -> bool:
+        return False
+
+    def close(self, *, cancel: bool = False) -> None:
+        pass
+
+    def describe(self) -> str:
+        return "inline"
+
+
+# --------------------------------------------------------------------------- torn rows
+
+
+def test_torn_row_that_ends_in_a_newline_is_redone(tmp_path):
+    """The issue's reproduction: cut the last row to a few fields and add a newline."""
+    out = tmp_path / "sw"
+    cfg = _cfg(3)
+    assert run_sweep(cfg, out, executor=InlineExecutor(), log=None).exit_code == 0
+    data = (out / RESULTS_CSV).read_bytes()
+    lines = data.splitlines(keepends=True)
+    torn_id = lines[-1].split(b",")[0].decode()
+    (out / RESULTS_CSV).write_bytes(b"".join(lines[:-1]) + b",".join(lines[-1].split(b",")[:10]) + b"\n")
+    res = run_sweep(cfg, out, executor=InlineExecutor(), log=None)
+    assert res.exit_code == 0 and res.ran == [torn_id]
+    rows = _rows(out)
+    assert sorted(r["run_id"] for r in rows) == sorted({r["run_id"] for r in rows}) and len(rows) == 3
+    assert all(None not in r.values() and r["status"] == "completed" for r in rows)
+
+
+def test_row_with_an_unparseable_number_is_not_done():
+    header = ["run_id", "status", "duration_s", "f_hm_nrms", "wall_time_s"]
+    good = dict(zip(header, ["0123456789abcdef", "completed", "0.5", "1.25", "0.1"]))
+    assert results_mod.row_is_whole(good, header)
+    assert not results_mod.row_is_whole({**good, "f_hm_nrms": "1.2x"}, header)
+    assert not results_mod.row_is_whole({**good, "run_id": "0123"}, header)
+    assert not results_mod.row_is_whole({**good, "wall_time_s": None}, header)  # missing cell
+    assert not results_mod.row_is_whole({**good, None: ["extra"]}, header)  # extra cells
+
+
+# --------------------------------------------------------------------------- full disk
+
+
+def test_enospc_on_a_saved_run_stops_the_sweep_and_is_redone(tmp_path, monkeypatch):
+    """A run whose files cannot be saved is never a permanent failed row: the sweep stops with
+    OutputWriteError, and once space is back the same sweep completes every run."""
+    import exo_mj.record as record
+
+    out = tmp_path / "sw"
+    cfg = _cfg(3, save_runs=True)
+    real = record.write_timeseries_csv
+    calls = {"n": 0}
+
+    def second_fails(traj, path):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        real(traj, path)
+
+    monkeypatch.setattr(record, "write_timeseries_csv", second_fails)
+    with pytest.raises(OutputWriteError, match="No space left on device"):
+        run_sweep(cfg, out, executor=InlineExecutor(), log=None)
+    rows = _rows(out)
+    assert len(rows) == 1 and rows[0]["status"] == "completed"
+    monkeypatch.setattr(record, "write_timeseries_csv", real)
+    res = run_sweep(cfg, out, executor=InlineExecutor(), log=None)
+    assert res.exit_code == 0 and len(res.ran) == 2
+    assert {r["status"] for r in _rows(out)} == {"completed"} and len(_rows(out)) == 3
+
+
+def test_enospc_on_results_csv_leaves_whole_rows_and_exit_74(tmp_path, monkeypatch, capsys):
+    """A short write then ENOSPC on results.csv: the file is cut back to its last whole row,
+    the CLI prints one line and exits 74."""
+    out = tmp_path / "sw"
+    cfg_file = tmp_path / "s.toml"
+    cfg_file.write_text('[sweep]\nexperiment = "set3"\nduration_s = 0.3\n[grid]\nhuman_seed = [0, 1, 2]\n')
+    real_write = os.write
+    state = {"rows": 0}
+
+    def flaky(fd, data):
+        if fd == getattr(flaky, "fd", None):
+            state["rows"] += 1
+            if state["rows"] == 2:
+                real_write(fd, data[: len(data) // 2])
+                raise OSError(errno.ENOSPC, "No space left on device")
+        return real_write(fd, data)
+
+    real_init = results_mod.ResultsFile.__init__
+
+    def init(self, *a, **kw):
+        real_init(self, *a, **kw)
+        flaky.fd = self._fd
+
+    monkeypatch.setattr(results_mod.ResultsFile, "__init__", init)
+    monkeypatch.setattr(results_mod.os, "write", flaky)
+    monkeypatch.setattr("exo_mj.sweep.run.make_executor", lambda workers, scheduler: InlineExecutor())
+    code = main(["sweep", str(cfg_file), "--out", str(out)])
+    err = capsys.readouterr().err
+    assert code == EXIT_WRITE_ERROR
+    assert [ln for ln in err.splitlines() if ln.startswith("exo-mj: error")] and "Traceback" not in err
+    assert (out / RESULTS_CSV).read_bytes().endswith(b"\n")
+    rows = _rows(out)
+    assert len(rows) == 1 and all(results_mod.row_is_whole(r, list(rows[0])) for r in rows)
+
+
+# --------------------------------------------------------------------------- memory
+
+
+def test_submission_is_bounded_and_lazy():
+    ex = InlineExecutor()
+    produced = []
+
+    def jobs():
+        for i in range(1000):
+            produced.append(i)
+            yield i, (i,)
+
+    got = []
+    parallel.run_jobs(ex, abs, jobs(), lambda k, v: got.append(v))
+    assert sorted(got) == list(range(1000)) and ex.max_pending <= ex.cap
+
+
+def test_huge_grid_and_huge_samples_are_refused_before_building(tmp_path):
+    big = parse_sweep({"sweep": {"experiment": "set3", "duration_s": 0.3},
+                       "grid": {"human_seed": list(range(1000)), "noise_seed": list(range(1000)),
+                                "low": ["c1", "c2", "c3"]}})  # fmt: skip
+    t0 = time.perf_counter()
+    with pytest.raises(ParameterError, match="3,000,000 runs.*--allow-large"):
+        run_sweep(big, tmp_path / "a", workers=1, log=None)
+    rnd = parse_sweep({"sweep": {"experiment": "set3", "duration_s": 0.3, "mode": "random", "samples": 100_000_000},
+                       "random": {"payload_kg": {"dist": "uniform", "low": 0.0, "high": 2.0}}})  # fmt: skip
+    with pytest.raises(ParameterError, match="--allow-large"):
+        run_sweep(rnd, tmp_path / "b", workers=1, log=None)
+    assert time.perf_counter() - t0 < 5.0 and not (tmp_path / "a").exists()
+
+
+# --------------------------------------------------------------------------- orphans
+
+
+def _children(pid: int) -> list[int]:
+    try:
+        return [int(x) for x in Path(f"/proc/{pid}/task/{pid}/children").read_text().split()]
+    except OSError:
+        return []
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().split(")")[-1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+@pytest.mark.skipif(not Path("/proc/self/task").exists(), reason="needs /proc to find the worker processes")
+def test_workers_die_within_seconds_of_a_kill_9_of_the_parent(tmp_path):
+    cfg = tmp_path / "s.toml"
+    cfg.write_text('[sweep]\nexperiment = "set3"\nduration_s = 600\n[grid]\nhuman_seed = [0, 1, 2, 3]\n')
+    proc = subprocess.Popen([*PY, "sweep", str(cfg), "--out", str(tmp_path / "sw"), "--workers", "2"],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)  # fmt: skip
+    workers: list[int] = []
+    try:
+        deadline = time.monotonic() + 60
+        while len(workers := [c for c in _children(proc.pid)]) < 3 and time.monotonic() < deadline:
+            time.sleep(0.05)  # 2 workers + the resource tracker
+        assert len(workers) >= 2, workers
+        time.sleep(1.0)  # the workers are past their initializer, inside a run
+        proc.kill()
+        proc.wait(timeout=10)
+        deadline = time.monotonic() + 5.0
+        while any(_alive(w) for w in workers) and time.monotonic() < deadline:
+            time.sleep(0.05)
+        assert not any(_alive(w) for w in workers), [w for w in workers if _alive(w)]
+    finally:  # if the test fails, leave no orphans behind
+        proc.kill()
+        for w in workers:
+            try:
+                os.kill(w, signal.SIGKILL)
+            except OSError:
+                pass
+
+
+def test_sigterm_to_the_sweep_parent_stops_like_ctrl_c(tmp_path):
+    cfg = tmp_path / "s.toml"
+    cfg.write_text('[sweep]\nexperiment = "set3"\nduration_s = 1.0\n[grid]\nhuman_seed = [0, 1, 2, 3, 4, 5, 6, 7]\n')
+    out = tmp_path / "sw"
+    argv = [*PY, "sweep", str(cfg), "--out", str(out), "--workers", "1"]
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and (not (out / RESULTS_CSV).exists() or len(_rows(out)) < 1):
+        time.sleep(0.05)
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 143 and "Traceback" not in err, err
+    rows = _rows(out)
+    assert 1 <= len(rows) < 8 and all(r["status"] == "completed" for r in rows)
+    assert subprocess.run(argv, capture_output=True, timeout=120).returncode == 0
+    assert len({r["run_id"] for r in _rows(out)}) == len(_rows(out)) == 8
+
+
+# --------------------------------------------------------------------------- Dask
+
+
+@pytest.mark.parametrize("address", ["notanaddress", "tcp://127.0.0.1:1"])
+def test_bad_scheduler_address_one_line_fast(tmp_path, capsys, address):
+    pytest.importorskip("distributed")
+    cfg = tmp_path / "s.toml"
+    cfg.write_text('[sweep]\nexperiment = "set3"\nduration_s = 0.3\n')
+    t0 = time.perf_counter()
+    code = main(["sweep", str(cfg), "--out", str(tmp_path / "o"), "--scheduler", address])
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1 and "Traceback" not in err, err
+    assert time.perf_counter() - t0 < 8.0
+
+
+def test_scheduler_file_that_is_not_json(tmp_path, capsys):
+    pytest.importorskip("distributed")
+    bad = tmp_path / "sched.json"
+    bad.write_text("not json")
+    cfg = tmp_path / "s.toml"
+    cfg.write_text('[sweep]\nexperiment = "set3"\nduration_s = 0.3\n')
+    code = main(["sweep", str(cfg), "--out", str(tmp_path / "o"), "--scheduler", str(bad)])
+    err = capsys.readouterr().err
+    assert code == 2 and "is not JSON" in err and len(err.strip().splitlines()) == 1
+
+
+def test_dask_cluster_without_workers_stops_with_a_message(tmp_path, monkeypatch):
+    distributed = pytest.importorskip("distributed")
+    monkeypatch.setattr(parallel, "NO_WORKERS_TIMEOUT_S", 1.5)
+    monkeypatch.setattr(parallel, "DASK_POLL_S", 0.2)
+    with distributed.LocalCluster(n_workers=0, processes=False, dashboard_address=None) as cluster:
+        t0 = time.perf_counter()
+        with pytest.raises(parallel.ClusterError, match="no workers for 1.5 s"):
+            run_sweep(_cfg(2), tmp_path / "sw", scheduler=cluster.scheduler_address, log=None)
+        assert time.perf_counter() - t0 < 15.0
