@@ -26,6 +26,7 @@ importing mujoco, and writing CSV/JSON needs none of it.
 from __future__ import annotations
 
 import json
+import os
 import uuid
 import warnings
 from collections.abc import Mapping, Sequence
@@ -336,7 +337,12 @@ def log_trajectory(
     ``"rerun+http://127.0.0.1:9876/proxy"``) must be given. Each call uses its own
     ``RecordingStream`` with a fresh recording id, so repeated calls in one process
     never mix and the global recording is left untouched.
+
+    For a live viewer Rerun's own log lines are silenced (unless RUST_LOG is set): a viewer that
+    cannot be reached raises here, and the caller reports it once.
     """
+    if spawn or connect_url is not None:
+        os.environ.setdefault("RUST_LOG", "off")
     import rerun as rr
 
     modes = (rrd_path is not None) + bool(spawn) + (connect_url is not None)

@@ -243,6 +243,13 @@ def _viewer_reachable(url: str, timeout_s: float) -> str | None:
         return f"no viewer at {host}:{port} ({exc.strerror or exc})"
 
 
+def _no_display() -> str | None:
+    """Why a spawned viewer cannot open a window here (Linux without DISPLAY/WAYLAND_DISPLAY), or None."""
+    if sys.platform.startswith("linux") and not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        return "no display (DISPLAY and WAYLAND_DISPLAY are unset), so no viewer can start; use --rrd FILE instead"
+    return None
+
+
 def _write_file(path: Path, write: Callable[[Path], None]) -> None:
     """``write(tmp)`` into a temporary sibling of ``path``, then rename it into place; the
     temporary file is removed if anything fails."""
@@ -301,7 +308,7 @@ def write_outputs(
                 if sink.to_file:
                     _write_file(sink.file_path(out_dir), lambda tmp: log_trajectory(traj, rrd_path=tmp, **kw))
                 else:
-                    why = None if sink.spawn else _viewer_reachable(sink.connect_url, VIEWER_TIMEOUT_S)
+                    why = _no_display() if sink.spawn else _viewer_reachable(sink.connect_url, VIEWER_TIMEOUT_S)
                     if why is not None:
                         raise ConnectionError(why)
                     log_trajectory(

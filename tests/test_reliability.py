@@ -283,3 +283,55 @@ def test_output_files_get_ordinary_permissions(tmp_path):
     assert main(["sweep", str(cfg), "--out", str(tmp_path / "sw"), "--workers", "1"]) == 0
     for p in (out / "result.json", out / "timeseries.csv", out / "run.rrd", tmp_path / "sw" / "results.csv"):
         assert (p.stat().st_mode & 0o777) == _default_mode(), p
+
+
+def test_spawn_without_a_display_is_a_quick_warning(tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    if not sys.platform.startswith("linux"):
+        pytest.skip("the display check is Linux's (DISPLAY / WAYLAND_DISPLAY)")
+    out = tmp_path / "o"
+    t0 = time.perf_counter()
+    code = main(["run", "--experiment", "set3", "--duration", "0.3", "--out", str(out), "--spawn"])
+    err = capsys.readouterr().err
+    assert code == 0 and "no display" in err and _status(out) == "completed"
+    assert time.perf_counter() - t0 < 20.0
+
+
+# --------------------------------------------------------------------------- MJCF checks
+
+
+def _edited_model(tmp_path: Path, pattern: str, new: str) -> Path:
+    """The default MJCF with the first match of the regex ``pattern`` replaced by ``new``."""
+    import re
+
+    from exo_mj.model import load_spec
+
+    _, src, _ = load_spec(None)
+    text, n = re.subn(pattern, new, Path(src).read_text(), count=1)
+    assert n == 1, pattern
+    p = tmp_path / "edited.xml"
+    p.write_text(text)
+    return p
+
+
+def test_negative_hmi_stiffness_in_the_mjcf_is_refused(tmp_path, capsys):
+    model = _edited_model(tmp_path, r'(<fixed name="hmi"[^>]*?) stiffness="[^"]*"', r'\1 stiffness="-40"')
+    code = main(["run", "--experiment", "set3", "--duration", "0.3", "--model", str(model),
+                 "--out", str(tmp_path / "o")])  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 2 and _one_line(err) and "stiffness = -40" in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_coarse_timestep_runs_with_a_warning(tmp_path, capsys):
+    from exo_mj.params import TESTED_TIMESTEP_MAX_S
+
+    model = _edited_model(tmp_path, r'timestep="[^"]*"', 'timestep="0.001"')
+    assert 0.001 > TESTED_TIMESTEP_MAX_S
+    code = main(["run", "--experiment", "set3", "--duration", "0.3", "--model", str(model),
+                 "--out", str(tmp_path / "o")])  # fmt: skip
+    err = capsys.readouterr().err
+    doc = json.loads((tmp_path / "o" / "result.json").read_text())
+    assert code == 0 and "coarser than" in err
+    assert any("timestep 0.001 s" in w for w in doc["warnings"])
