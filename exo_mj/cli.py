@@ -217,12 +217,18 @@ def main(argv: list[str] | None = None) -> int:
     if argv is None:
         signals.exit_on_stop(code)
         if code > 128:
-            # Stopped by a signal; the files are complete and fsync'ed.  Leave now: a Ctrl-C that
-            # landed in an extension module's start-up code makes CPython re-kill itself with
-            # SIGINT at exit (status -2) even though it was handled.
-            sys.stdout.flush()
-            sys.stderr.flush()
-            os._exit(code)
+            # Stopped by a signal; the files are complete and fsync'ed.  Run the exit handlers
+            # (multiprocessing's clean-up of its semaphores among them) and leave with the code:
+            # a Ctrl-C that landed in an extension module's start-up code makes CPython re-kill
+            # itself with SIGINT at a normal exit (status -2) even though it was handled.
+            import atexit
+
+            try:
+                atexit._run_exitfuncs()
+            finally:
+                sys.stdout.flush()
+                sys.stderr.flush()
+                os._exit(code)
     return code
 
 

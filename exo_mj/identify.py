@@ -292,12 +292,12 @@ def run_identify(
     """
     from .human import Hold
     from .record import write_result_json
-    from .runner import RerunSink, prepare_out_dir, write_outputs
+    from .runner import RerunSink, RunOutputs, check_out_dir, write_outputs
     from .sim import simulate
 
     spec = ExcitationSpec(kind=excitation, duration_s=duration_s, seed=seed)
-    out = prepare_out_dir(out_dir)
-    exc_dir = prepare_out_dir(out / "excitation")
+    out = check_out_dir(out_dir)  # created below, once every input is checked
+    exc_dir = out / "excitation"
     sink = RerunSink(enabled=rrd)
     sink.check(exc_dir)
     km = load_model(model_path, payload_kg=payload_kg, interface_stiffness_nm_rad=0.0)
@@ -320,17 +320,21 @@ def run_identify(
         q_safe_rad=safe,
     )
     q0 = float(q_ref[0])
-    res = simulate(km, loop, Hold(q0), duration_s=duration_s, sensors=sensors, seed=seed, q0_rad=q0)
-    result = write_outputs(
-        command="identify",
-        config={"excitation": spec.describe(), "sensors": sensors.__dict__.copy(), "q0_rad": q0},
-        km=km,
-        controller_config=loop.config_dict(),
-        res=res,
-        out_dir=exc_dir,
-        sink=sink,
-        recording_name=f"identify {excitation}",
-    )
+    config = {"excitation": spec.describe(), "sensors": sensors.__dict__.copy(), "q0_rad": q0}
+    with RunOutputs(exc_dir, sink, "identify", config) as outs:  # lock, older files out, "running"
+        (out / "nominal.json").unlink(missing_ok=True)  # an older identification's: never beside this one's data
+        res = simulate(km, loop, Hold(q0), duration_s=duration_s, sensors=sensors, seed=seed, q0_rad=q0)
+        result = write_outputs(
+            command="identify",
+            config=config,
+            km=km,
+            controller_config=loop.config_dict(),
+            res=res,
+            out_dir=exc_dir,
+            sink=sink,
+            recording_name=f"identify {excitation}",
+            outputs=outs,
+        )
     if res.status == "interrupted":
         raise KeyboardInterrupt
     if result["status"] != "completed":

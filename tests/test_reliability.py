@@ -335,3 +335,36 @@ def test_coarse_timestep_runs_with_a_warning(tmp_path, capsys):
     doc = json.loads((tmp_path / "o" / "result.json").read_text())
     assert code == 0 and "coarser than" in err
     assert any("timestep 0.001 s" in w for w in doc["warnings"])
+
+
+# --------------------------------------------------------------------------- table1 and identify
+
+
+def _sigterm_when_running(argv: list[str], run_dir: Path) -> subprocess.CompletedProcess:
+    proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    _wait_for(lambda: _status(run_dir) == "running", what=f"{run_dir}/result.json to say running")
+    time.sleep(0.5)
+    proc.send_signal(signal.SIGTERM)
+    out, err = proc.communicate(timeout=120)
+    return subprocess.CompletedProcess(argv, proc.returncode, out, err)
+
+
+def test_sigterm_stops_table1_like_ctrl_c(tmp_path):
+    out = tmp_path / "t1"
+    res = _sigterm_when_running([*PY, "table1", "--duration", "600", "--workers", "1", "--out", str(out)],
+                                out / "set2_fdrc_c1")  # fmt: skip
+    assert res.returncode == 143 and "Traceback" not in res.stderr, res.stderr
+    table = json.loads((out / "table1.json").read_text())
+    assert table["interrupted"] is True
+    assert _status(out / "set2_fdrc_c1") == "interrupted"
+
+
+def test_sigterm_stops_identify_and_leaves_no_nominal(tmp_path):
+    out = tmp_path / "id"
+    out.mkdir()
+    (out / "nominal.json").write_text('{"schema": "exo_mj.nominal/1"}')  # an older identification's
+    res = _sigterm_when_running([*PY, "identify", "--duration", "600", "--no-rrd", "--out", str(out)],
+                                out / "excitation")  # fmt: skip
+    assert res.returncode == 143 and "Traceback" not in res.stderr, res.stderr
+    assert _status(out / "excitation") == "interrupted"
+    assert not (out / "nominal.json").exists()
