@@ -198,7 +198,12 @@ def main(argv: list[str] | None = None) -> int:
     started: list[argparse.Namespace] = []
     try:
         with signals.handled():
-            code = _main(argv, started)
+            try:
+                code = _main(argv, started)
+            except Exception as exc:
+                if signals.caused_by_interrupt(exc):  # e.g. an extension's ImportError("initialization failed")
+                    raise KeyboardInterrupt from None
+                raise
     except KeyboardInterrupt:
         with signals.deferred():
             print("exo-mj: interrupted", file=sys.stderr)
@@ -393,6 +398,8 @@ def _main(argv: list[str] | None, started: list[argparse.Namespace]) -> int:
         print(f"exo-mj: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return 1
     except (ModelError, ParameterError, OutputError, ValueError) as exc:  # ValueError: bad controller override
+        if signals.caused_by_interrupt(exc):  # a stop request that a library turned into its own error
+            raise KeyboardInterrupt from None
         print(f"exo-mj: error: {' '.join(str(exc).split())}", file=sys.stderr)  # one line
         return 2
     return 2  # pragma: no cover - argparse guarantees a command

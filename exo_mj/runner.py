@@ -209,7 +209,7 @@ class RunOutputs:
 
         try:
             if not self._done and exc_type is not None:
-                if issubclass(exc_type, KeyboardInterrupt):
+                if issubclass(exc_type, KeyboardInterrupt) or signals.caused_by_interrupt(exc):
                     status, message = "interrupted", "stopped before the run's outputs were written"
                 else:
                     status, message = "failed", " ".join(f"{exc_type.__name__}: {exc}".split())

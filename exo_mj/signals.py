@@ -91,3 +91,16 @@ def exit_on_stop(code: int) -> None:
     if _main_thread():
         for s in STOP_SIGNALS:
             signal.signal(s, lambda _s, _f: os._exit(code))
+
+
+def caused_by_interrupt(exc: BaseException | None) -> bool:
+    """True if a KeyboardInterrupt is in ``exc``'s chain of causes: a stop request that arrived
+    while an extension module initialised or compiled (MuJoCo, numba) may come back as that
+    library's own error, e.g. ImportError("initialization failed")."""
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        if isinstance(exc, KeyboardInterrupt):
+            return True
+        seen.add(id(exc))
+        exc = exc.__cause__ or exc.__context__
+    return False

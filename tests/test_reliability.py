@@ -96,20 +96,24 @@ def test_stop_signal_mid_run_marks_partial_outputs(tmp_path, sig, code):
     """SIGTERM (batch schedulers, timeout, docker stop) is handled like Ctrl-C: the partial run
     is written and marked interrupted, exit 128 + signal; no file of the older run survives."""
     out = tmp_path / "x"
-    _older_run(out)
-    proc = subprocess.Popen([*PY, "run", "--experiment", "set3", "--duration", "600", "--out", str(out)],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
-    _wait_for(lambda: _status(out) == "running", what="the run to start")
-    time.sleep(0.5)  # inside the loop
-    proc.send_signal(sig)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == code, err
-    assert "Traceback" not in err
-    doc = json.loads((out / "result.json").read_text())
-    assert doc["status"] == "interrupted"
+    for wait_s in (0.5, 2.0, 5.0):  # until the signal lands inside the loop (set-up can be slow under load)
+        _older_run(out)
+        proc = subprocess.Popen([*PY, "run", "--experiment", "set3", "--duration", "600", "--out", str(out)],
+                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
+        _wait_for(lambda: _status(out) == "running", what="the run to start")
+        time.sleep(wait_s)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=120)
+        assert proc.returncode == code, err
+        assert "Traceback" not in err
+        doc = json.loads((out / "result.json").read_text())
+        assert doc["status"] == "interrupted"
+        assert (out / "run.rrd").exists() == (out / "timeseries.csv").exists()
+        assert not (out / "run.rrd").exists() or (out / "run.rrd").read_bytes() != b"OLD RECORDING"
+        if (out / "timeseries.csv").exists():
+            break
     ts = read_timeseries_csv(out / "timeseries.csv")
     assert 0 < ts["t_s"].size == doc["run"]["samples"] < 60000  # partial, whole rows
-    assert (out / "run.rrd").read_bytes() != b"OLD RECORDING"
     assert not list(out.glob(".*.tmp"))
 
 
