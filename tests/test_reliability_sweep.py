@@ -307,3 +307,32 @@ def test_dask_cluster_without_workers_stops_with_a_message(tmp_path, monkeypatch
         with pytest.raises(parallel.ClusterError, match="no workers for 1.5 s"):
             run_sweep(_cfg(2), tmp_path / "sw", scheduler=cluster.scheduler_address, log=None)
         assert time.perf_counter() - t0 < 15.0
+
+
+def test_full_tmpfs_with_save_runs_stops_and_records_no_failed_row(tmp_path):
+    """The issue's reproduction on a real 64 KB tmpfs: the saved runs do not fit, the sweep
+    stops with one line and exit 74, and no run became a permanent failed row."""
+    mnt = tmp_path / "small"
+    mnt.mkdir()
+    mounted = (
+        os.geteuid() == 0
+        and subprocess.run(
+            ["mount", "-t", "tmpfs", "-o", "size=64k", "tmpfs", str(mnt)], capture_output=True
+        ).returncode
+        == 0
+    )
+    if not mounted:
+        pytest.skip("mounting a tmpfs needs root (CAP_SYS_ADMIN); ENOSPC is covered by the simulated tests")
+    try:
+        cfg = tmp_path / "s.toml"
+        cfg.write_text(
+            '[sweep]\nexperiment = "set3"\nduration_s = 2.0\nsave_runs = true\n[grid]\nhuman_seed = [0, 1]\n'
+        )
+        res = subprocess.run([*PY, "sweep", str(cfg), "--out", str(mnt / "sw"), "--workers", "1"],
+                             capture_output=True, text=True, timeout=120)  # fmt: skip
+        assert res.returncode == EXIT_WRITE_ERROR, res.stderr
+        assert "Traceback" not in res.stderr
+        assert [ln for ln in res.stderr.splitlines() if ln.startswith("exo-mj: error")]
+        assert not [r for r in _rows(mnt / "sw") if r["status"] == "failed"]
+    finally:
+        subprocess.run(["umount", str(mnt)], check=False)
