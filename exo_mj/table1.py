@@ -9,9 +9,10 @@ from typing import Any
 
 from .experiments import TABLE1, Table1Row, configure
 from .files import DirLock, DirLockedError, atomic_write_text
+from .model import load_model
 from .parallel import LocalExecutor, check_workers, run_jobs
 from .record import write_result_json
-from .runner import OutputError, RerunSink, prepare_out_dir, run_experiment
+from .runner import OutputError, RerunSink, check_out_dir, prepare_out_dir, run_experiment
 
 
 def _run_row(
@@ -87,6 +88,10 @@ def run_table1(
     returned, and KeyboardInterrupt is raised again.
     """
     n = check_workers(workers or None)
+    check_out_dir(out_dir)
+    load_model(model_path)  # a bad model or duration is refused here, before DIR is created
+    first = TABLE1[0]
+    configure(first.experiment, high=first.high, low=first.low, payload_kg=first.payload_kg, duration_s=duration_s)
     out = prepare_out_dir(out_dir)
     try:
         with DirLock(out):  # each row's directory is locked by its own run

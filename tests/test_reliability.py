@@ -372,3 +372,16 @@ def test_sigterm_stops_identify_and_leaves_no_nominal(tmp_path):
     assert res.returncode == 143 and "Traceback" not in res.stderr, res.stderr
     assert _status(out / "excitation") == "interrupted"
     assert not (out / "nominal.json").exists()
+
+
+@pytest.mark.parametrize("command", ["sweep", "table1"])
+def test_bad_model_leaves_no_directory_for_sweep_and_table1(tmp_path, capsys, command):
+    bad = tmp_path / "bad.xml"
+    bad.write_text("<mujoco><worldbody></mujoco>")
+    out = tmp_path / "never"
+    cfg = tmp_path / "s.toml"
+    cfg.write_text('[sweep]\nexperiment = "set3"\nduration_s = 0.3\n')
+    argv = [command, *([str(cfg)] if command == "sweep" else []), "--model", str(bad), "--out", str(out)]
+    code = main(argv)
+    err = capsys.readouterr().err
+    assert code == 2 and _one_line(err) and not out.exists(), err

@@ -14,7 +14,7 @@ from typing import Any
 
 from ..parallel import Executor, check_executor_args, make_executor, run_jobs
 from ..params import ParameterError
-from ..runner import OutputWriteError, prepare_out_dir
+from ..runner import OutputWriteError, check_out_dir, prepare_out_dir
 from .config import MAX_RUNS, RunSpec, SweepConfig
 from .names import controller_label
 from .results import FINISHED, OUTPUT_ERROR, RESULTS_CSV, DirLock, ResultsFile, result_columns
@@ -110,8 +110,9 @@ def run_sweep(
             f"{cfg.source}: the sweep has {cfg.size():,} runs, more than {MAX_RUNS:,}; "
             "pass --allow-large to run it anyway (about 1 kB of memory per run before the first starts)"
         )
-    out = prepare_out_dir(out_dir)
+    check_out_dir(out_dir)
     km = load_model(model_path)  # fails early on a bad model; its hash enters the run ids
+    out = prepare_out_dir(out_dir)  # only now: refused input leaves no directory behind
     runs = cfg.runs(km.sha256)
     if nominal is not None:
         beliefs, source = nominal
