@@ -11,23 +11,28 @@
     exo-mj view    [--model PATH] [--experiment setN ...]
 
 Bad input ends with one line ``exo-mj: error: …`` on stderr and exit code 2; a failed
-(diverged) run exits 1 and an interrupted one 130, both after writing their partial outputs.
+(diverged) run exits 1, one stopped by Ctrl-C 130 and by SIGTERM 143, all after writing their
+partial outputs; outputs that could not be written (a full disk) exit 74 (sysexits EX_IOERR).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
+from . import signals
 from .argtypes import gain as _gain
 from .argtypes import nonneg_int as _nonneg_int
 from .argtypes import pos_float as _pos_float
 from .argtypes import pos_int as _pos_int
-from .experiments import EXPERIMENTS, HIGH_LEVEL_NAMES, HUMAN_MOTIONS, LOW_LEVEL_NAMES
 
+# Only the standard library above: main() installs the stop-signal handlers before anything
+# heavy (numpy, MuJoCo) is imported, so a Ctrl-C during start-up prints no traceback.
 EXIT_CODES = {"completed": 0, "failed": 1, "interrupted": 130}
+EXIT_WRITE_ERROR = 74  #: sysexits.h EX_IOERR: an output could not be written (full disk, I/O error)
 
 
 class _Parser(argparse.ArgumentParser):
@@ -79,6 +84,8 @@ def _add_video_option(run: argparse.ArgumentParser) -> None:
 
 
 def _add_render_view(sub) -> None:
+    from .experiments import EXPERIMENTS, HIGH_LEVEL_NAMES, HUMAN_MOTIONS, LOW_LEVEL_NAMES
+
     rd = sub.add_parser("render", help="MP4 of a finished run from its timeseries.csv (offscreen, extra .[video])")
     rd.add_argument("run_dir", type=Path, metavar="RUN_DIR", help="directory of a finished exo-mj run")
     rd.add_argument("--out", type=Path, default=None, help="video file (default RUN_DIR/run.mp4)")
@@ -156,6 +163,8 @@ def _run_video(args, code: int) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .experiments import EXPERIMENTS, HIGH_LEVEL_NAMES, HUMAN_MOTIONS, LOW_LEVEL_NAMES
+
     ap = _Parser(prog="exo-mj", description=__doc__.split("\n\n")[0])
     sub = ap.add_subparsers(dest="command", required=True, parser_class=_Parser)
 
@@ -243,6 +252,10 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="run on Dask: scheduler address (tcp://host:8786) or scheduler file; pip install -e .[dask]",
     )
+    sw.add_argument(
+        "--allow-large", action="store_true", help="run a sweep of more than 100000 runs (refused otherwise)"
+    )
+    sw.add_argument("--nominal", type=Path, default=None, help="controller θ̂(0) from `exo-mj identify` (nominal.json)")
     _add_human_model(sw, default=None)  # None: the sweep file's [sweep] human_model (default motion)
 
     _add_claims_parser(sub)
@@ -260,6 +273,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _add_freqresp(sub) -> None:
+    from .experiments import HIGH_LEVEL_NAMES, LOW_LEVEL_NAMES
     from .freqresp import LOOPS
 
     fq = sub.add_parser("freqresp", help="measured frequency response: low-level bandwidth or interaction impedance")
@@ -409,6 +423,9 @@ def _sensors(pairs: list[tuple[str, float]]):
 
 
 def _report(result: dict) -> int:
+    if "write_error" in result["outputs"]:
+        print(f"exo-mj: error: {result['outputs']['write_error']} (result.json says failed)", file=sys.stderr)
+        return EXIT_WRITE_ERROR
     m = result["metrics"]
     print(
         f"{result['status']}: f_hm_nrms = {m['f_hm_nrms']:.4g} N*m*s/rad, f_hm_rms = {m['f_hm_rms']:.4g} N*m, "
@@ -418,6 +435,8 @@ def _report(result: dict) -> int:
         print(f"exo-mj: warning: {w}", file=sys.stderr)
     if result["status"] != "completed":
         print(f"exo-mj: {result['status']}: {result['message']} (partial outputs written)", file=sys.stderr)
+    if result["status"] == "interrupted":
+        return signals.stop_exit_code()
     return EXIT_CODES[result["status"]]
 
 
@@ -438,10 +457,117 @@ def _sweep_human_model(cfg, human_model: str | None):
 
 
 def main(argv: list[str] | None = None) -> int:
+    """The command line.  SIGINT and SIGTERM stop every command the same way (exo_mj.signals);
+    called as a program (``argv`` None), a stop request after the command has finished ends
+    the process at once with the command's exit code."""
+    code = 2
+    started: list[argparse.Namespace] = []
+    try:
+        with signals.handled():
+            try:
+                code = _main(argv, started)
+            except Exception as exc:
+                if signals.caused_by_interrupt(exc):  # e.g. an extension's ImportError("initialization failed")
+                    raise KeyboardInterrupt from None
+                raise
+    except KeyboardInterrupt:
+        with signals.deferred():
+            print("exo-mj: interrupted", file=sys.stderr)
+            out = started[0].out if started else None
+            if started and started[0].command not in ("run", "replay"):
+                out = None
+            elif not started:  # stopped while the parser was built: read the two words it needs
+                out = _run_out_of(sys.argv[1:] if argv is None else argv)
+            if out is not None:
+                _mark_interrupted(Path(out))
+        code = signals.stop_exit_code()
+    except SystemExit as exc:  # argparse: --help, or a bad argument (exit 2)
+        code = exc.code if isinstance(exc.code, int) else 2
+        if argv is not None:
+            raise
+    if argv is None:
+        signals.exit_on_stop(code)
+        if code > 128:
+            # Stopped by a signal; the files are complete and fsync'ed.  Run the exit handlers
+            # (multiprocessing's clean-up of its semaphores among them) and leave with the code:
+            # a Ctrl-C that landed in an extension module's start-up code makes CPython re-kill
+            # itself with SIGINT at a normal exit (status -2) even though it was handled.
+            import atexit
+
+            try:
+                atexit._run_exitfuncs()
+            finally:
+                sys.stdout.flush()
+                sys.stderr.flush()
+                os._exit(code)
+    return code
+
+
+def _run_out_of(argv: list[str]) -> str | None:
+    """``--out`` of a ``run`` or ``replay`` command line, read without argparse (None if none)."""
+    if not argv or argv[0] not in ("run", "replay"):
+        return None
+    for i, a in enumerate(argv):
+        if a == "--out" and i + 1 < len(argv):
+            return argv[i + 1]
+        if a.startswith("--out="):
+            return a.split("=", 1)[1]
+    return None
+
+
+def _mark_interrupted(out: Path) -> None:
+    """After a stop request that came before the run's outputs were started (during imports or
+    set-up): if DIR exists and holds an older run, replace its result.json by one that says
+    ``interrupted`` and remove its other files, as the run itself would have done.  Standard
+    library only (the heavy modules may be what was being imported)."""
+    import os
+    import tempfile
+    import time
+
+    if not out.is_dir():
+        return
+    result = out / "result.json"
+    try:
+        import fcntl
+
+        fd = os.open(out / ".exo_mj.lock", os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            return  # another command writes there: not ours to touch
+        try:
+            try:
+                if json.loads(result.read_text()).get("run", {}).get("pid") == os.getpid():
+                    return  # the run's own transaction already wrote its status
+            except (OSError, ValueError, AttributeError):
+                pass
+            doc = {
+                "schema": "exo_mj.result/1",
+                "status": "interrupted",
+                "message": "stopped before the run started; the files of the run that was here before were removed",
+                "run": {"pid": os.getpid(), "stopped_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())},
+            }
+            tmp = tempfile.NamedTemporaryFile("w", dir=out, prefix=".result.json.", suffix=".tmp", delete=False)
+            with tmp:
+                json.dump(doc, tmp, indent=2, sort_keys=True)
+            os.chmod(tmp.name, 0o644)
+            os.replace(tmp.name, result)
+            for name in ("timeseries.csv", "run.rrd"):
+                (out / name).unlink(missing_ok=True)
+        finally:
+            os.close(fd)
+    except (ImportError, OSError):
+        return
+
+
+def _main(argv: list[str] | None, started: list[argparse.Namespace]) -> int:
     args = build_parser().parse_args(argv)
+    started.append(args)
     from .model import ModelError
+    from .parallel import ClusterError
     from .params import ParameterError
-    from .runner import OutputError
+    from .runner import OutputError, OutputWriteError
 
     try:
         if args.command == "run":
@@ -512,6 +638,8 @@ def main(argv: list[str] | None = None) -> int:
                 model_path=args.model,
                 workers=args.workers,
                 scheduler=args.scheduler,
+                nominal=_nominal(args.nominal),
+                allow_large=args.allow_large,
             )
             print(res.summary())
             return res.exit_code
@@ -526,6 +654,7 @@ def main(argv: list[str] | None = None) -> int:
             from .runner import prepare_out_dir
 
             if args.json:
+                _check_json_path(args.json)
                 prepare_out_dir(args.json.resolve().parent)
             out = run_bench(
                 model_path=args.model,
@@ -543,15 +672,30 @@ def main(argv: list[str] | None = None) -> int:
             if args.precision:
                 _bench_precision(args, out)
             if args.json:
-                args.json.write_text(json.dumps(out, indent=2, sort_keys=True))
+                from .files import atomic_write_text
+
+                atomic_write_text(args.json, json.dumps(out, indent=2, sort_keys=True))
             return 0
+    except OutputWriteError as exc:
+        print(f"exo-mj: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return EXIT_WRITE_ERROR
+    except ClusterError as exc:
+        print(f"exo-mj: error: {' '.join(str(exc).split())}", file=sys.stderr)
+        return 1
     except (ModelError, ParameterError, OutputError, ValueError) as exc:  # ValueError: bad controller override
+        if signals.caused_by_interrupt(exc):  # a stop request that a library turned into its own error
+            raise KeyboardInterrupt from None
         print(f"exo-mj: error: {' '.join(str(exc).split())}", file=sys.stderr)  # one line
         return 2
-    except KeyboardInterrupt:
-        print("exo-mj: interrupted", file=sys.stderr)
-        return 130
     return 2  # pragma: no cover - argparse guarantees a command
+
+
+def _check_json_path(path: Path) -> None:
+    """``bench --json PATH`` must name a file, checked before the bench runs."""
+    from .runner import OutputError
+
+    if path.is_dir():
+        raise OutputError(f"--json {path} is a directory; give a file path, e.g. {path / 'bench.json'}")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -60,6 +60,7 @@ def simulate(
     delay_samples: int = 0,
     native_plugin: bool | None = None,
     settle_s: float = SETTLE_S,
+    initial_act: tuple[float, float, float] | None = None,
 ) -> SimResult:
     """Run one closed-loop simulation.
 
@@ -82,6 +83,8 @@ def simulate(
         settle_s: settling pre-roll before t = 0 [s] (module docstring), in [0, MAX_DURATION_S];
             rounded to whole samples; 0 starts the loop at t = 0 from the static holding
             pressures (open-loop replays and the identification's excitation do).
+        initial_act: (P1 [Pa], P2 [Pa], x_v [-]) at t = 0 instead of the holding pressures
+            with the spool centred (Plant.reset).
     """
     plant = Plant(km, sensors, delay_samples=delay_samples, native_plugin=native_plugin)
     ok = isinstance(duration_s, (int, float)) and math.isfinite(duration_s) and 0 < duration_s <= MAX_DURATION_S
@@ -96,7 +99,7 @@ def simulate(
         raise ParameterError(f"settle_s = {settle_s!r} must be a number in [0, {MAX_DURATION_S:g}] s")
     n_settle = int(round(settle_s / ts))
     with plant:
-        plant.reset(human, n_ticks, seed=seed, q0_rad=q0_rad, settle_samples=n_settle)
+        plant.reset(human, n_ticks, seed=seed, q0_rad=q0_rad, settle_samples=n_settle, initial_act=initial_act)
         names = (plant.body_names, plant.site_names) if record_poses else ((), ())
         buf = TrajectoryBuffer.for_run(PlantTruth._fields, controller.diagnostic_names, n_ticks, *names)
         # Bound once: the loop runs every sample.

@@ -20,11 +20,13 @@ from pathlib import Path
 from typing import Any
 
 from .experiments import TABLE1, Table1Row, configure
+from .files import DirLock, DirLockedError, atomic_write_text
 from .human import check_human_model
+from .model import load_model
 from .parallel import LocalExecutor, check_workers, run_jobs
 from .params import ParameterError
 from .record import write_result_json
-from .runner import RerunSink, prepare_out_dir, run_experiment
+from .runner import OutputError, RerunSink, check_out_dir, prepare_out_dir, run_experiment
 from .stats import mean_sd, paired_log_ratio
 
 BASELINE_KEY = "set2_fdrc_c1"  #: the row every ratio is taken to (FDRC+C1, the paper's normalisation)
@@ -203,8 +205,34 @@ def run_table1(
     if isinstance(seeds, bool) or not isinstance(seeds, int) or seeds < 1:
         raise ParameterError(f"seeds = {seeds!r} must be a whole number >= 1")
     check_human_model(human_model)
-    out = prepare_out_dir(out_dir)
     n = check_workers(workers or None)
+    check_out_dir(out_dir)
+    load_model(model_path)  # a bad model or duration is refused here, before DIR is created
+    first = TABLE1[0]
+    configure(first.experiment, high=first.high, low=first.low, payload_kg=first.payload_kg, duration_s=duration_s)
+    out = prepare_out_dir(out_dir)
+    try:
+        with DirLock(out):  # each row's directory is locked by its own run
+            return _run_rows(out, n, model_path, duration_s, seed, nominal, human_model, seeds)
+    except DirLockedError as exc:
+        raise OutputError(str(exc)) from None
+
+
+def _clear_older(out: Path) -> None:
+    """Remove an older table's files, so none can be mistaken for this one's (a row that does
+    not run this time, after Ctrl-C, leaves no file of the older table behind)."""
+    write_result_json(out / "table1.json", {"rows": [], "interrupted": False, "status": "running"})
+    (out / "table1.md").unlink(missing_ok=True)
+    row_dirs = [out] + sorted(out.glob("seed_*"))  # the first seed's rows, then the other seeds'
+    for row in TABLE1:
+        (out / f"{row.key}.rrd").unlink(missing_ok=True)
+        for base in row_dirs:
+            for name in ("result.json", "timeseries.csv"):
+                (base / row.key / name).unlink(missing_ok=True)
+
+
+def _run_rows(out: Path, n: int, model_path, duration_s, seed, nominal, human_model, seeds) -> dict[str, Any]:
+    _clear_older(out)
     t0 = time.perf_counter()
     seed_list = [seed + i for i in range(seeds)]
     runs: dict[tuple[str, int], dict] = {}
@@ -239,7 +267,7 @@ def run_table1(
     text = render_markdown(rows)
     if seeds > 1:
         text += render_seed_markdown(rows, comparisons, seed_list)
-    (out / "table1.md").write_text(text)
+    atomic_write_text(out / "table1.md", text)
     if interrupted:
         raise KeyboardInterrupt
     return table

@@ -129,6 +129,13 @@ class _InProcess:
         fut.set_result(fn(*args))
         return fut
 
+    def capacity(self) -> int:
+        return 1
+
+    def wait_any(self, futures):
+        return list(futures)  # all done at submit
+
+
     def as_completed(self, futures):
         return iter(list(futures))
 

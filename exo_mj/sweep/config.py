@@ -33,6 +33,10 @@ from .names import (
     plant_names,
 )
 
+#: Largest sweep run without --allow-large: the run list (about 1 kB per run) and the ids of
+#: results.csv stay in memory, so 100 000 runs take about 100 MB before the first one starts.
+MAX_RUNS = 100_000
+
 _SWEEP_KEYS = ("experiment", "duration_s", "mode", "samples", "seed", "nominal", "save_runs", "human_model")
 _SECTIONS = ("sweep", "grid", "random", "fixed")
 _NOMINAL = ("baseline", "plant")
@@ -59,12 +63,19 @@ class RunSpec:
     nominal: str = "baseline"  #: the controller's NominalModel from the "baseline" model or the edited "plant"
     model_sha256: str = ""
     human_model: str = "motion"  #: exo_mj.human.HUMAN_MODELS
+    #: θ̂(0) beliefs of an identified nominal.json (NominalModel overrides; sweep gains still
+    #: override them) and that file's sha256 ("" = the paper's θ̂(0)).
+    beliefs: Mapping[str, float] = field(default_factory=dict)
+    nominal_sha256: str = ""
+    nominal_path: str = ""  #: where that file was read (not part of the id: a copy is the same nominal)
 
     def params(self) -> dict[str, Any]:
         """The run's parameters as one flat dict, the one its id hashes: the run's own, then
-        the plant and controller names sorted, then ``nominal`` and ``model_sha256`` (and
-        ``human_model`` unless it is the default "motion", so that existing run ids stay)."""
+        the plant and controller names sorted, then ``nominal`` and ``model_sha256``, then
+        ``human_model`` unless it is the default "motion" and ``nominal_sha256`` only with an
+        identified nominal file (so that the ids of existing sweeps stay as they were)."""
         human = {} if self.human_model == "motion" else {"human_model": self.human_model}
+        extra = {"nominal_sha256": self.nominal_sha256} if self.nominal_sha256 else {}
         return {
             "experiment": self.experiment,
             "duration_s": self.duration_s,
@@ -76,15 +87,21 @@ class RunSpec:
             "nominal": self.nominal,
             "model_sha256": self.model_sha256,
             **human,
+            **extra,
         }
+
+    def nominal_source(self) -> Any:
+        """result.json's ``controller.nominal_source``: "paper" or {"path", "sha256"} of the file."""
+        return {"path": self.nominal_path, "sha256": self.nominal_sha256} if self.nominal_sha256 else "paper"
 
     @functools.cached_property
     def run_id(self) -> str:
         return run_id(self.params())
 
     def to_dict(self) -> dict[str, Any]:
-        """``run_id`` followed by :meth:`params` (a results.csv row's parameter cells)."""
-        return {"run_id": self.run_id, **self.params()}
+        """``run_id`` followed by :meth:`params` (a results.csv row's parameter cells) and
+        ``nominal_source``: "paper", or the sha256 of the identified nominal file."""
+        return {"run_id": self.run_id, **self.params(), "nominal_source": self.nominal_sha256 or "paper"}
 
 
 @dataclass(frozen=True)
@@ -132,6 +149,11 @@ class SweepConfig:
         """Plant and controller names the sweep sets (the results.csv columns beyond the run's own)."""
         human = {"human_model"} if self.human_model != "motion" else set()
         return sorted((set(self.fixed) | set(self.grid) | set(self.random) | human) - set(RUN_PARAMS))
+
+    def size(self) -> int:
+        """The number of runs :meth:`runs` expands to before duplicates merge (computed, not built)."""
+        n = math.prod(len(v) for v in self.grid.values())
+        return n * self.samples if self.mode == "random" else n
 
     def runs(self, model_sha256: str) -> list[RunSpec]:
         """Every run, in submission order (duplicates merged).

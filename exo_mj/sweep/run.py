@@ -8,16 +8,16 @@ import statistics
 import sys
 import time
 from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
 from ..parallel import Executor, check_executor_args, make_executor, run_jobs
 from ..params import ParameterError
-from ..runner import prepare_out_dir
-from .config import RunSpec, SweepConfig
+from ..runner import OutputWriteError, check_out_dir, prepare_out_dir
+from .config import MAX_RUNS, RunSpec, SweepConfig
 from .names import controller_label
-from .results import FINISHED, RESULTS_CSV, DirLock, ResultsFile, result_columns
+from .results import FINISHED, OUTPUT_ERROR, RESULTS_CSV, DirLock, ResultsFile, result_columns
 from .worker import run_one
 
 
@@ -74,6 +74,8 @@ def run_sweep(
     executor: Executor | None = None,
     max_runs: int | None = None,
     log: Callable[[str], None] | None = _stderr,
+    nominal: tuple[dict[str, float], dict[str, str]] | None = None,
+    allow_large: bool = False,
 ) -> SweepResult:
     """Run every run of ``cfg`` not yet in ``DIR/results.csv``; append each as it finishes.
 
@@ -87,6 +89,11 @@ def run_sweep(
             dask-jobqueue cluster); run_sweep closes it (a DaskExecutor leaves a Client it was given open).
         max_runs: run at most this many of the missing runs, then stop (for tests and trials).
         log: progress lines ("[12/40] …"); None for silence.
+        nominal: an identified θ̂(0) for every run's controller, as
+            :func:`exo_mj.identify.load_nominal` returns it; its sha256 enters each run id and
+            the ``nominal_source`` column ("paper" without one).
+        allow_large: run a sweep of more than MAX_RUNS runs (refused otherwise, before anything
+            is built: its run list alone would take about 1 kB per run).
 
     Raises:
         KeyboardInterrupt: after Ctrl-C, once every finished run is recorded (exo_mj.parallel's policy).
@@ -98,9 +105,21 @@ def run_sweep(
         raise ParameterError("give an executor, or workers / scheduler, not both")
     if executor is None:
         check_executor_args(workers, scheduler)
-    out = prepare_out_dir(out_dir)
+    if cfg.size() > MAX_RUNS and not allow_large:
+        raise ParameterError(
+            f"{cfg.source}: the sweep has {cfg.size():,} runs, more than {MAX_RUNS:,}; "
+            "pass --allow-large to run it anyway (about 1 kB of memory per run before the first starts)"
+        )
+    check_out_dir(out_dir)
     km = load_model(model_path)  # fails early on a bad model; its hash enters the run ids
+    out = prepare_out_dir(out_dir)  # only now: refused input leaves no directory behind
     runs = cfg.runs(km.sha256)
+    if nominal is not None:
+        beliefs, source = nominal
+        runs = [
+            replace(r, beliefs=dict(beliefs), nominal_sha256=source["sha256"], nominal_path=source["path"])
+            for r in runs
+        ]
     ids = {r.run_id for r in runs}
     t0 = time.perf_counter()
     with DirLock(out):
@@ -167,6 +186,8 @@ def _execute(
         )
 
     def on_result(rid: str, row: dict) -> None:
+        if row["status"] == OUTPUT_ERROR:  # a full disk is not the run's fault: stop, redo on resume
+            raise OutputWriteError(f"sweep stopped: run {rid} could not save its files: {row['error']}")
         if row["status"] not in FINISHED:  # "interrupted": Ctrl-C reached the workers
             raise KeyboardInterrupt
         record(by_id[rid], row)
@@ -187,8 +208,10 @@ def _execute(
         ex.close(cancel=True)
         log(f"sweep: interrupted; {skipped + len(ran)} of {total} runs are in results.csv — run again to resume")
         raise
-    except BaseException:
+    except BaseException as exc:
         ex.close(cancel=True)
+        if isinstance(exc, OutputWriteError):
+            log(f"sweep: stopped; {skipped + len(ran)} of {total} runs are in results.csv — free space and run again")
         raise
     ex.close()
     return lost
