@@ -135,7 +135,6 @@ class _InProcess:
     def wait_any(self, futures):
         return list(futures)  # all done at submit
 
-
     def as_completed(self, futures):
         return iter(list(futures))
 
