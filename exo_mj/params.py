@@ -27,9 +27,9 @@ MAX_DURATION_S = 3600.0
 #: MuJoCo turns it into NaN.
 MAX_PAYLOAD_KG = 200.0
 
-#: Coarsest MuJoCo timestep the plant's accuracy tests cover [s] (tests/test_plant.py compares
-#: the plant with a Radau solution of Eq. 1 at 0.25 ms and 0.5 ms); a model with a coarser
-#: <option timestep> runs, with a warning in result.json.
+#: Coarsest MuJoCo timestep the plant's accuracy tests cover [s] (tests/test_plant.py holds the
+#: plant within 1 % of Ps of a Radau solution of Eq. 1 at the default 0.5 ms); a model with a
+#: coarser <option timestep> runs, with a warning in result.json.
 TESTED_TIMESTEP_MAX_S = 5e-4
 
 

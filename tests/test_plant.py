@@ -187,7 +187,7 @@ def _radau_error(dt_s: float) -> tuple[float, float]:
 def test_plant_matches_stiff_radau_reference():
     """Issue criterion: pressure error < 1 % of Ps and angle error < 1e-3 rad over a valve
     sequence that reverses flow, intensifies chamber 2 above Ps and travels 0.4 rad."""
-    q_err, p_err = _radau_error(2.5e-4)
+    q_err, p_err = _radau_error(load_model().dt_s)  # the default step (0.5 ms)
     assert p_err < 0.01
     assert q_err < 1e-3
 
@@ -195,8 +195,8 @@ def test_plant_matches_stiff_radau_reference():
 def test_halving_dt_does_not_increase_error():
     """First-order scheme: halving dt should roughly halve the error; require it not to grow
     (and to shrink by at least 25 %, which a broken coupling would not)."""
-    e1 = _radau_error(5e-4)
-    e2 = _radau_error(2.5e-4)
+    e1 = _radau_error(1e-3)
+    e2 = _radau_error(5e-4)
     assert e2[0] <= 0.75 * e1[0]
     assert e2[1] <= 0.75 * e1[1]
 
@@ -361,13 +361,15 @@ def test_null_leakage_damping_matches_linearisation(write_model):
     """Centred valve, no gravity, no friction: the valve's null leakage holds both chambers at
     (Ps + Pr)/2 and the human spring balances the resulting −h(A1 − A2)(Ps + Pr)/2.  A small
     velocity kick about that equilibrium rings at the frequency and damping ratio of the
-    linearised (q, q̇, P1, P2) model: the responses agree to 5 % of the peak (the phase error
-    of first-order time stepping at dt·ω ≈ 0.02 accumulates over the cycles of the response)."""
+    linearised (q, q̇, P1, P2) model: the responses agree to 5 % of the peak at a 0.25 ms step
+    (the phase error of first-order time stepping at dt·ω ≈ 0.02 accumulates over the cycles
+    of the response)."""
     xml = default_xml().replace('gravity="0 0 -9.81"', 'gravity="0 0 0"')
     xml = set_numeric(xml, "knee_coulomb_nm", "0")
     km = load_model(write_model(xml))
     hp, mech = km.hyd, km.mech
     m = km.model
+    m.opt.timestep = 2.5e-4  # half the default: the test is of the physics; the step's error is Radau's test
     m.dof_damping[km.knee_dof] = 0.0
     k = mech.interface_stiffness_nm_rad
     p_mid = 0.5 * (hp.supply_pressure_pa + hp.return_pressure_pa)
