@@ -119,7 +119,9 @@ def _render_view_command(args) -> int:
                 height=args.height,
                 overlay=not args.no_overlay,
             )
-            print(f"{frames} frames -> {out}")
+            from .render import video_recording_path
+
+            print(f"{frames} frames -> {out}; Rerun: {video_recording_path(out)}")
             return 0
         from .experiments import configure
 
@@ -154,6 +156,7 @@ def _run_video(args, code: int) -> int:
             width=args.width,
             height=args.height,
             overlay=not args.no_overlay,
+            recording=not args.no_rrd,  # the video's Rerun recording beside the MP4, with the run's id
         )
     except (NoGLBackend, RenderError) as exc:
         print(f"exo-mj: error: video not written: {' '.join(str(exc).split())}", file=sys.stderr)

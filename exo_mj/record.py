@@ -326,8 +326,12 @@ def log_trajectory(
     recording_name: str | None = None,
     scene: Scene | None = None,
     flush_timeout_s: float | None = None,
+    recording_id: str | None = None,
 ) -> None:
     """Send a finished run to Rerun: a .rrd file, a spawned viewer, or a running viewer.
+
+    ``recording_id``: the recording's id (default a fresh UUID); a second file written with the
+    same id and ``app_id`` (the run's video, :func:`log_video`) merges with it in the viewer.
 
     ``flush_timeout_s``: the longest wait for a viewer to take the data
     (``RecordingStream.flush(timeout_sec=…)``; None: until it is delivered, right for a file);
@@ -357,7 +361,7 @@ def log_trajectory(
     if scene is not None and (missing := set(scene.body_names) - set(traj.body_names)):
         raise ValueError(f"scene bodies {sorted(missing)} have no recorded pose; trajectory has {traj.body_names}")
     bp = blueprint()
-    rec = rr.RecordingStream(app_id, recording_id=uuid.uuid4())
+    rec = rr.RecordingStream(app_id, recording_id=recording_id or uuid.uuid4())
     if rrd_path is not None:
         rec.save(rrd_path, default_blueprint=bp)
     elif spawn:
@@ -377,6 +381,46 @@ def log_trajectory(
     finally:
         if rrd_path is not None:  # closes the file and writes its footer
             rec.disconnect()
+
+
+#: Entity of a run's video in its Rerun recording.
+VIDEO_ENTITY = "video"
+
+
+def log_video(
+    mp4_path: str | Path,
+    rrd_path: str | Path,
+    *,
+    recording_id: str | None = None,
+    app_id: str = "exo_mj",
+    recording_name: str | None = None,
+) -> int:
+    """Write the MP4 of a run into the .rrd ``rrd_path`` as Rerun video: the file as an
+    ``AssetVideo`` (static) at :data:`VIDEO_ENTITY`, and a ``VideoFrameReference`` per frame on
+    the run's ``"time"`` timeline at the frame's own timestamp (the video plays in run time,
+    frame k at t = k/fps).  With the run recording's ``recording_id`` the viewer merges the two
+    files (``rerun run.rrd run.video.rrd``) and shows the video beside the plots.  Returns the
+    number of frames.  H.264 MP4s need a viewer that can decode them (the native viewer uses
+    the ffmpeg on the PATH)."""
+    import rerun as rr
+
+    video = rr.AssetVideo(path=str(mp4_path))
+    ts_ns = np.asarray(video.read_frame_timestamps_nanos(), dtype=np.int64)
+    rec = rr.RecordingStream(app_id, recording_id=recording_id or uuid.uuid4())
+    rec.save(str(rrd_path))
+    try:
+        if recording_name is not None:
+            rec.send_recording_name(recording_name)
+        rec.log(VIDEO_ENTITY, video, static=True)
+        rec.send_columns(
+            VIDEO_ENTITY,
+            indexes=[rr.TimeColumn(TIMELINE, duration=ts_ns.astype("timedelta64[ns]"))],
+            columns=rr.VideoFrameReference.columns_nanos(ts_ns),
+        )
+        rec.flush()
+    finally:
+        rec.disconnect()
+    return int(ts_ns.size)
 
 
 # --------------------------------------------------------------------------- reading back

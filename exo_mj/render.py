@@ -283,11 +283,15 @@ def render_run(
     width: int = 640,
     height: int = 480,
     overlay: bool = True,
+    recording: bool = True,
 ) -> tuple[Path, int]:
     """The video of a finished run: ``run_dir/timeseries.csv`` → ``out`` (default run_dir/run.mp4).
 
     The model is the run's own (``result.json``: path and edits, e.g. the payload), unless
     ``model_path`` is given; the edits only change masses, which the video does not show.
+    ``recording``: also write the video as a Rerun recording beside the MP4 (run.mp4 →
+    run.video.rrd, :func:`exo_mj.record.log_video`) with the run recording's id from
+    result.json, so that ``rerun run.rrd run.video.rrd`` shows it beside the plots.
     """
     from .model import load_model
 
@@ -295,17 +299,38 @@ def render_run(
     traj = read_trajectory(run_dir)
     km = load_model(model_path if model_path is not None else _run_model_path(run_dir))
     target = Path(out) if out is not None else run_dir / "run.mp4"
-    return target, write_video(km, traj, target, fps=fps, width=width, height=height, overlay=overlay)
+    frames = write_video(km, traj, target, fps=fps, width=width, height=height, overlay=overlay)
+    if recording:
+        from .record import log_video
+
+        log_video(
+            target, video_recording_path(target), recording_id=_run_field(run_dir, "outputs", "rerun", "recording_id")
+        )
+    return target, frames
 
 
-def _run_model_path(run_dir: Path) -> Path | None:
+def video_recording_path(mp4: str | Path) -> Path:
+    """Where :func:`render_run` writes the Rerun recording of the video ``mp4``."""
+    mp4 = Path(mp4)
+    return mp4.parent / f"{mp4.stem}.video.rrd"
+
+
+def _run_field(run_dir: Path, *keys: str):
+    """A field of the run's result.json, or None."""
     import json
 
     try:
-        path = json.loads((run_dir / "result.json").read_text())["model"]["path"]
+        value = json.loads((run_dir / "result.json").read_text())
+        for key in keys:
+            value = value[key]
     except (OSError, ValueError, KeyError, TypeError):
         return None
-    return Path(path) if Path(path).is_file() else None
+    return value
+
+
+def _run_model_path(run_dir: Path) -> Path | None:
+    path = _run_field(run_dir, "model", "path")
+    return Path(path) if isinstance(path, str) and Path(path).is_file() else None
 
 
 def read_video(path: str | Path) -> Sequence[np.ndarray]:

@@ -22,6 +22,7 @@ import os
 import platform
 import sys
 import time
+import uuid
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -303,7 +304,13 @@ def write_outputs(
         except OSError as exc:
             write_error = f"cannot write {csv_path}: {exc.strerror or exc}"
         if sink.enabled and write_error is None:
-            kw = dict(recording_name=recording_name, scene=scene_from_model(km.model, BODY_NAMES))
+            recording_id = str(uuid.uuid4())  # in result.json: the run's video recording reuses it
+            rrd_info["recording_id"] = recording_id
+            kw = dict(
+                recording_name=recording_name,
+                scene=scene_from_model(km.model, BODY_NAMES),
+                recording_id=recording_id,
+            )
             try:
                 if sink.to_file:
                     _write_file(sink.file_path(out_dir), lambda tmp: log_trajectory(traj, rrd_path=tmp, **kw))

@@ -159,8 +159,10 @@ class TrajectoryBuffer:
 
     def trajectory(self) -> Trajectory:
         """A copy of the rows filled so far (works on a partial, interrupted run)."""
-        n = self.n
-        data = np.frombuffer(self._rows, dtype=np.float64).reshape(n, len(self.column_names))
+        n, width = self.n, len(self.column_names)
+        # Only the first n rows: a stop signal that lands between a row's fromlist and n += 1
+        # leaves one more row's values in the buffer, which are not a recorded sample.
+        data = np.frombuffer(self._rows, dtype=np.float64)[: n * width].reshape(n, width)
         cols = {name: data[:, i].copy() for i, name in enumerate(self.column_names)}
         for alias, source in self._aliases.items():
             cols[alias] = cols[source].copy() if source in cols else np.full(n, np.nan)

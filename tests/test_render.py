@@ -151,3 +151,26 @@ def test_view_without_a_display_exits_2_quickly():
     assert res.returncode == 2 and time.perf_counter() - t0 < 15
     lines = res.stderr.strip().splitlines()
     assert len(lines) == 1 and "needs a display" in lines[0] and "render" in lines[0] and "Rerun" in lines[0]
+
+
+def test_the_video_goes_into_a_rerun_recording_with_the_runs_id(tmp_path, renderer):
+    """run --video with a recording: run.video.rrd holds one VideoFrameReference per frame on
+    the run's "time" timeline (60 ± 1 for 2 s at 30 fps), written with the recording id that
+    result.json gives for run.rrd, so that the viewer merges the two files."""
+    pytest.importorskip("imageio_ffmpeg", reason="MP4 needs the 'video' extra (imageio, imageio-ffmpeg)")
+    import json
+
+    from rerun.chunk import RrdReader
+
+    from exo_mj.record import TIMELINE
+    from exo_mj.render import video_recording_path
+
+    out = tmp_path / "run"
+    argv = ["run", "--experiment", "set3", "--duration", "2", "--out", str(out)]
+    assert cli_main([*argv, "--video", str(out / "run.mp4"), "--width", "160", "--height", "120"]) == 0
+    rid = json.loads((out / "result.json").read_text())["outputs"]["rerun"]["recording_id"]
+    assert len(rid) == 36
+    rrd = video_recording_path(out / "run.mp4")
+    assert rrd == out / "run.video.rrd" and rrd.is_file()
+    rows = sum(c.num_rows for c in RrdReader(rrd).stream() if not c.is_static and TIMELINE in c.timeline_names)
+    assert abs(rows - 60) <= 1
