@@ -61,6 +61,7 @@ def simulate(
     native_plugin: bool | None = None,
     settle_s: float = SETTLE_S,
     initial_act: tuple[float, float, float] | None = None,
+    native_tick: bool | None = None,
 ) -> SimResult:
     """Run one closed-loop simulation.
 
@@ -85,7 +86,13 @@ def simulate(
             pressures (open-loop replays and the identification's excitation do).
         initial_act: (P1 [Pa], P2 [Pa], x_v [-]) at t = 0 instead of the holding pressures
             with the spool centred (Plant.reset).
+        native_tick: None = run each sample's work but the physics step as one compiled call
+            (:mod:`exo_mj.tick`) when the loop is a built-in one it supports, else this
+            module's loop; False = always this module's loop; True = require the compiled
+            tick (ParameterError if it does not support the loop).  Same results.
     """
+    if not (native_tick is None or isinstance(native_tick, bool)):
+        raise ParameterError(f"native_tick = {native_tick!r} must be True, False or None")
     plant = Plant(km, sensors, delay_samples=delay_samples, native_plugin=native_plugin)
     ok = isinstance(duration_s, (int, float)) and math.isfinite(duration_s) and 0 < duration_s <= MAX_DURATION_S
     if not ok:
@@ -102,36 +109,46 @@ def simulate(
         plant.reset(human, n_ticks, seed=seed, q0_rad=q0_rad, settle_samples=n_settle, initial_act=initial_act)
         names = (plant.body_names, plant.site_names) if record_poses else ((), ())
         buf = TrajectoryBuffer.for_run(PlantTruth._fields, controller.diagnostic_names, n_ticks, *names)
-        # Bound once: the loop runs every sample.
-        measure, hold, truth, advance = plant.measure, plant.hold, plant.truth, plant.advance
-        update, diagnostics, record = controller.update, controller.diagnostics, buf.record
-        status, message, k, settled = "completed", "ok", 0, 0
-        every = max(1, n_ticks // 100)
-        t_wall = time.perf_counter()
-        try:
-            for settled in range(n_settle):  # unrecorded, the human still at q_h(0)
-                meas = measure()
-                if settled == 0:
-                    controller.reset(meas)
-                hold(update(meas))
-                advance()
-            settled = n_settle
-            for k in range(n_ticks):
-                meas = measure()
-                if k == 0 and n_settle == 0:
-                    controller.reset(meas)
-                hold(update(meas))  # acts during [t_k, t_k + ts)
-                if record_poses:
-                    plant.poses_into(*buf.poses())
-                record(truth(), meas, diagnostics())
-                advance()
-                if progress is not None and k % every == 0:
-                    progress(k / n_ticks)
-        except SimulationDiverged as exc:
-            status, message = "failed", str(exc) + ("" if settled == n_settle else " (during the settling pre-roll)")
-        except KeyboardInterrupt:
-            t_now = k * ts if settled == n_settle else (settled - n_settle) * ts
-            status, message = "interrupted", f"interrupted by the user at t = {t_now:.3f} s"
+        fast = native_tick is not False and _tick().supported(plant, controller)
+        if native_tick and not fast:
+            raise ParameterError("native_tick = True, but the compiled tick does not support this controller or plant")
+        if fast:
+            t_wall = time.perf_counter()
+            status, message, settled, _ = _tick().run(plant, controller, buf, n_ticks, n_settle, record_poses, progress)
+        else:
+            # Bound once: the loop runs every sample.
+            measure, hold, truth, advance = plant.measure, plant.hold, plant.truth, plant.advance
+            update, diagnostics, record = controller.update, controller.diagnostics, buf.record
+            status, message, k, settled = "completed", "ok", 0, 0
+            every = max(1, n_ticks // 100)
+            t_wall = time.perf_counter()
+            try:
+                for settled in range(n_settle):  # unrecorded, the human still at q_h(0)
+                    meas = measure()
+                    if settled == 0:
+                        controller.reset(meas)
+                    hold(update(meas))
+                    advance()
+                settled = n_settle
+                for k in range(n_ticks):
+                    meas = measure()
+                    if k == 0 and n_settle == 0:
+                        controller.reset(meas)
+                    hold(update(meas))  # acts during [t_k, t_k + ts)
+                    if record_poses:
+                        plant.poses_into(*buf.poses())
+                    record(truth(), meas, diagnostics())
+                    advance()
+                    if progress is not None and k % every == 0:
+                        progress(k / n_ticks)
+            except SimulationDiverged as exc:
+                status, message = (
+                    "failed",
+                    str(exc) + ("" if settled == n_settle else " (during the settling pre-roll)"),
+                )
+            except KeyboardInterrupt:
+                t_now = k * ts if settled == n_settle else (settled - n_settle) * ts
+                status, message = "interrupted", f"interrupted by the user at t = {t_now:.3f} s"
         wall = time.perf_counter() - t_wall
     if progress is not None:
         progress(1.0)
@@ -143,3 +160,10 @@ def simulate(
         physics_steps=(settled + buf.n) * plant.substeps,
         settle_s=n_settle * ts,
     )
+
+
+def _tick():
+    """:mod:`exo_mj.tick`, imported on first use (it imports the controllers)."""
+    from . import tick
+
+    return tick

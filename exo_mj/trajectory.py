@@ -153,6 +153,20 @@ class TrajectoryBuffer:
         self._rows.fromlist(row)
         self.n += 1
 
+    def extend(self, rows: np.ndarray) -> None:
+        """Add the rows of a C-contiguous float64 array of shape (m, len(column_names))."""
+        rows = np.ascontiguousarray(rows, dtype=np.float64)
+        if rows.ndim != 2 or rows.shape[1] != self._width:
+            raise ValueError(f"rows of shape {rows.shape} for {self._width} columns")
+        if self.n + rows.shape[0] > self._capacity:
+            raise IndexError(f"TrajectoryBuffer is full ({self._capacity} rows)")
+        self._rows.frombytes(rows.tobytes())
+        self.n += rows.shape[0]
+
+    def pose_slots(self, i: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Views of the pose slots of row ``i`` (for a loop that adds its rows in one :meth:`extend`)."""
+        return self._bpos[i], self._bquat[i], self._spos[i]
+
     def poses(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Views of the pose slots of the row that the next :meth:`append` or :meth:`record` adds."""
         return self._bpos[self.n], self._bquat[self.n], self._spos[self.n]

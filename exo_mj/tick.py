@@ -1,0 +1,361 @@
+"""The simulation loop of :mod:`exo_mj.sim` with each sample's work in one compiled call.
+
+Per sample the loop of :func:`exo_mj.sim.simulate` places the human, samples the sensors,
+updates the controller, saturates and delays the command, records a row and steps the
+physics.  Here everything but the physics step runs in one numba call per sample
+(:func:`_tick`); the physics stays MuJoCo's, one ``mujoco.mj_step(m, d, nstep=ts/dt)`` per
+sample, with the native hydraulic plugin.  The arithmetic is the readable path's, operation by
+operation, so the trajectories are bit-identical (tests/test_tick.py):
+
+* sensors: the encoder count is round-half-even, ``rint(q/res)·res``, as Python's ``round``;
+  the velocity filter is v ← a·v + (1 − a)·(q_m − q_m,prev)/ts; the noise is drawn up front
+  from the run's Generator with the same calls in the same order as
+  :class:`~exo_mj.sensors.SensorSuite` (blocks of ``NOISE_BLOCK`` × 3 standard normals);
+* controller: the fused laws of :mod:`exo_mj.control.fused` (cascade) or the motion laws
+  (Set1 tracking), the same functions the Python path calls; x1d(t) and the tracking
+  reference(t) are called in Python once per sample before the run, in sample order, with the
+  sampling instants the loop would pass;
+* the command: non-finite → SimulationDiverged, saturation to ±valve_limit, the delay line as
+  a ring of ``delay_samples`` commands (zeros first), as :meth:`Plant.hold`;
+* the row: :class:`~exo_mj.plant.PlantTruth`, the measurement and the diagnostics, in the
+  column order of :meth:`TrajectoryBuffer.for_run`;
+* the divergence check after the physics step and its message are :meth:`Plant.advance`'s.
+
+It runs only for the built-in loops (:func:`supported`): a :class:`CascadeController` on its
+fused native path or a :class:`TrackingController` with the built-in ARC or PID motion loop,
+the human as a motion source, the native plugin, and numba loading.  Anything else (any other
+or user-written controller, the impedance human, the Python plugin or controller, no numba)
+runs the readable loop of :mod:`exo_mj.sim`.  Poses for the 3D view are copied in Python after
+the compiled call, as the readable loop does.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any
+
+import mujoco
+import numpy as np
+
+from . import jit
+from .control.cascade import CascadeController, TrackingController
+from .control.fused import DIAGNOSTIC_NAMES, N_STATE, S_MOTION, cascade_arc_law, cascade_pid_law
+from .control.motion_loops import ARCMotionLoop, PIDFeedforwardLoop, arc_law, pid_law
+from .hydraulics import cylinder_torque_kernel, param_vector
+from .measurement import Measurement
+from .plant import Plant, PlantTruth, SimulationDiverged
+from .sensors import NOISE_BLOCK
+from .trajectory import TrajectoryBuffer
+
+# Laws of the compiled tick (I[I_LAW]).
+LAW_CASCADE_ARC, LAW_CASCADE_PID, LAW_TRACK_ARC, LAW_TRACK_PID = range(4)
+
+# Mode bits of one compiled call: sample the sensors; update the controller, hold the command
+# and record the row.
+MEASURE, CONTROL = 1, 2
+
+# Integer vector I: MjData indices, layout and counters.
+(I_KQ, I_KD, I_HQ, I_HD, I_ACT, I_CYL, I_SETTLE, I_LAW, I_DELAY, I_RING, I_ROWS) = range(11)
+(I_PF, I_PR, I_PM, I_NV, I_PRM, I_END) = range(11, 17)  # offsets into P; I_END = len(P)
+N_I = 17
+
+# Float vector W: constants, sensor state, the current sample, controller state, delay ring.
+(W_TS, W_RES, W_A, W_NF, W_NP, W_STIFF, W_VLIM, W_PMAX, W_QPREV, W_V, W_U, W_BAD_U) = range(12)
+W_SAMPLED = 12  #: 7 values: t, q, q_h, F_hm, P1, P2, x_v
+W_MEAS = 19  #: 6 values: the Measurement
+W_S = 25  #: N_STATE values: the fused controller state
+W_DIAG = W_S + N_STATE  #: 11 values: the last diagnostics
+W_RINGBUF = W_DIAG + len(DIAGNOSTIC_NAMES)  #: delay_samples values
+N_TRUTH = len(PlantTruth._fields)
+N_ROW = N_TRUTH + len(Measurement._fields) - 1 + len(DIAGNOSTIC_NAMES)
+
+# Columns of the per-sample input table `seq`: t_k, q_h(t_k), its rate, and (x1d, ẋ1d) for
+# the cascade or (x2d, ẋ2d) for tracking.
+N_SEQ = 5
+
+
+def _tick(mode, g, qpos, qvel, act, ctrl, I, W, P, seq, noise, rows):  # noqa: E741
+    """One sample ``g`` (settling samples first) of the loop; returns 0, or 2 when the
+    controller's command is not finite (then it is in W[W_BAD_U] and nothing is recorded)."""
+    ts = W[W_TS]
+    if mode & MEASURE:
+        t, qh = seq[g, 0], seq[g, 1]
+        qpos[I[I_HQ]] = qh
+        qvel[I[I_HD]] = seq[g, 2]
+        q = qpos[I[I_KQ]]
+        a = I[I_ACT]
+        p1, p2, xv = act[a], act[a + 1], act[a + 2]
+        f = W[W_STIFF] * (qh - q)
+        res = W[W_RES]
+        qm = np.rint(q / res) * res
+        v_raw = (qm - W[W_QPREV]) / ts
+        v = W[W_A] * W[W_V] + (1.0 - W[W_A]) * v_raw
+        W[W_V] = v
+        W[W_QPREV] = qm
+        m = W_SAMPLED
+        W[m], W[m + 1], W[m + 2], W[m + 3], W[m + 4], W[m + 5], W[m + 6] = t, q, qh, f, p1, p2, xv
+        m = W_MEAS
+        W[m], W[m + 1], W[m + 2] = t, qm, v
+        W[m + 3] = f + W[W_NF] * noise[g, 0]
+        W[m + 4] = p1 + W[W_NP] * noise[g, 1]
+        W[m + 5] = p2 + W[W_NP] * noise[g, 2]
+    if not mode & CONTROL:
+        return 0
+    m = W_MEAS
+    qm, v, fm, p1m, p2m = W[m + 1], W[m + 2], W[m + 3], W[m + 4], W[m + 5]
+    s = W[W_S : W_S + N_STATE]
+    pf, pr = P[I[I_PF] : I[I_PR]], P[I[I_PR] : I[I_PM]]
+    pm, nv = P[I[I_PM] : I[I_NV]], P[I[I_NV] : I[I_PRM]]
+    ra, rb = seq[g, 3], seq[g, 4]
+    law = I[I_LAW]
+    nan = math.nan
+    if law == LAW_CASCADE_ARC:
+        d = cascade_arc_law(s, fm, qm, p1m, p2m, ra, rb, pf, pr, pm, nv)
+    elif law == LAW_CASCADE_PID:
+        d = cascade_pid_law(s, fm, qm, v, ra, rb, pf, pr, pm)
+    elif law == LAW_TRACK_ARC:
+        th_e = s[S_MOTION]
+        z2, u_raw, u, th_next = arc_law(qm, ra, rb, p1m, p2m, th_e, pm, nv)
+        s[S_MOTION] = th_next
+        d = (nan, nan, nan, ra, rb, z2, nan, nan, th_e, u_raw, u)
+    else:
+        z2, u_raw, u, integral = pid_law(qm, v, ra, rb, s[S_MOTION], pm)
+        s[S_MOTION] = integral
+        d = (nan, nan, nan, ra, rb, z2, nan, nan, nan, u_raw, u)
+    j = W_DIAG
+    W[j], W[j + 1], W[j + 2], W[j + 3], W[j + 4], W[j + 5] = d[0], d[1], d[2], d[3], d[4], d[5]
+    W[j + 6], W[j + 7], W[j + 8], W[j + 9], W[j + 10] = d[6], d[7], d[8], d[9], d[10]
+    u = d[10]
+    if not math.isfinite(u):
+        W[W_BAD_U] = u
+        return 2
+    vlim = W[W_VLIM]
+    u = vlim if u > vlim else (-vlim if u < -vlim else u)
+    n_delay = I[I_DELAY]
+    if n_delay > 0:
+        r = I[I_RING]
+        u, W[W_RINGBUF + r] = W[W_RINGBUF + r], u
+        I[I_RING] = r + 1 if r + 1 < n_delay else 0
+    ctrl[I[I_CYL]] = u
+    W[W_U] = u
+    k = g - I[I_SETTLE]
+    if k >= 0:
+        m = W_SAMPLED
+        p1, p2 = W[m + 4], W[m + 5]
+        row = rows[k]
+        row[0], row[1], row[2], row[3], row[4] = W[m], W[m + 1], qvel[I[I_KD]], W[m + 2], W[m + 3]
+        row[5], row[6], row[7], row[8] = p1, p2, u, W[m + 6]
+        row[9] = cylinder_torque_kernel(p1, p2, P[I[I_PRM] : I[I_END]])
+        for i in range(5):
+            row[N_TRUTH + i] = W[W_MEAS + 1 + i]
+        for i in range(11):
+            row[N_TRUTH + 5 + i] = W[W_DIAG + i]
+        I[I_ROWS] = k + 1
+    return 0
+
+
+_compiled: Any = None
+
+
+def compiled_tick() -> Callable:
+    """The compiled :func:`_tick` (compiled, or loaded from numba's cache, once per process)."""
+    global _compiled
+    if _compiled is None:
+        import numba
+
+        # Importing these registers the laws and kernels that _tick calls with numba.
+        from .control import native as native_ctrl
+        from .fastpath import SOURCE_DIGEST as PLUGIN_DIGEST
+
+        jit.register_jitable((_tick,))
+        digest = jit.code_digest((_tick,)) ^ native_ctrl.SOURCE_DIGEST ^ PLUGIN_DIGEST
+        _compiled = _make(digest, numba)
+    return _compiled
+
+
+def _make(source_digest: int, numba):
+    body = _tick
+
+    def tick(mode, g, qpos, qvel, act, ctrl, I, W, P, seq, noise, rows):  # noqa: E741
+        if source_digest < 0:  # never true; ties the cache to the code of the tick and its laws
+            W[0] = 0.0
+        return body(mode, g, qpos, qvel, act, ctrl, I, W, P, seq, noise, rows)
+
+    return jit.compile_cached(lambda cache: numba.njit(cache=cache), tick)
+
+
+def supported(plant: Plant, controller: Any) -> bool:
+    """Whether the compiled tick can run this plant and controller (module docstring)."""
+    if plant.native_plugin is False or plant._muscle is not None or not jit.native_usable():
+        return False
+    if type(controller) is CascadeController:
+        fused = controller._fused
+        return fused is not None and fused.native
+    if type(controller) is TrackingController:
+        return type(controller.motion_loop) in (ARCMotionLoop, PIDFeedforwardLoop)
+    return False
+
+
+class TickRun:
+    """The compiled loop of one reset :class:`Plant` and its controller (see :func:`run`)."""
+
+    def __init__(self, plant: Plant, controller: Any, buf: TrajectoryBuffer, n_ticks: int, n_settle: int) -> None:
+        if buf.column_names[:N_TRUTH] != PlantTruth._fields or len(buf.column_names) != N_ROW:
+            raise ValueError(f"the compiled tick writes {N_ROW} columns, the buffer has {buf.column_names}")
+        if tuple(controller.diagnostic_names) != DIAGNOSTIC_NAMES:
+            raise ValueError("the compiled tick records the built-in diagnostics only")
+        self.plant, self.controller, self.buf = plant, controller, buf
+        self.n_ticks, self.n_settle = n_ticks, n_settle
+        n_total = n_settle + n_ticks
+        d = plant.data
+        self.qpos, self.qvel, self.act, self.ctrl = d.qpos, d.qvel, d.act, d.ctrl
+        suite = plant._measure.__self__
+        sp = suite.params
+        ts = plant.sample_time_s
+        k0 = plant._k0
+        times = [(k - k0) * ts for k in range(n_total)]  # Plant.measure's sampling instants
+        seq = np.empty((n_total, N_SEQ))
+        seq[:, 0] = times
+        seq[:, 1] = plant._qh[:n_total]
+        seq[:, 2] = plant._qh_vel[:n_total]
+        if type(controller) is CascadeController:
+            f = controller._fused
+            ref = f.force_loop.x1d
+            law = LAW_CASCADE_ARC if f.arc else LAW_CASCADE_PID
+            params = list(f.params) + ([] if f.arc else [np.zeros(0)])
+        else:
+            ref = controller.reference
+            ml = controller.motion_loop
+            arc = type(ml) is ARCMotionLoop
+            law = LAW_TRACK_ARC if arc else LAW_TRACK_PID
+            params = [np.zeros(0), np.zeros(0), ml.law_params, ml.nominal.vector if arc else np.zeros(0)]
+        seq[:, 3:5] = [tuple(map(float, ref(t))) for t in times]
+        self.seq = seq
+        blocks = -(-n_total // NOISE_BLOCK)  # SensorSuite's draws, in its order
+        self.noise = np.concatenate([suite.rng.standard_normal((NOISE_BLOCK, 3)) for _ in range(blocks)])
+        params.append(param_vector(plant.km.hyd))
+        offsets = np.cumsum([0] + [len(p) for p in params])
+        self.P = np.concatenate([np.asarray(p, dtype=np.float64) for p in params])
+        km = plant.km
+        self.I = np.zeros(N_I, dtype=np.int64)
+        ii = (km.knee_qpos, km.knee_dof, km.human_qpos, km.human_dof, km.plugin_ids.act_adr, km.plugin_ids.cylinder)
+        self.I[:6] = ii
+        self.I[I_SETTLE], self.I[I_LAW], self.I[I_DELAY] = n_settle, law, plant.delay_samples
+        self.I[I_PF : I_END + 1] = offsets
+        self.W = np.zeros(W_RINGBUF + max(plant.delay_samples, 1))
+        self.W[:8] = (
+            ts,
+            suite._res,
+            suite._a,
+            sp.force_noise_nm,
+            sp.pressure_noise_pa,
+            plant._stiff,
+            plant._vlim,
+            plant._pmax,
+        )
+        self.W[W_QPREV], self.W[W_V] = suite._q_prev, suite._v
+        self.rows = np.zeros((n_ticks, N_ROW))
+        self.tick = compiled_tick()
+
+    def call(self, mode: int, g: int) -> int:
+        return self.tick(
+            mode, g, self.qpos, self.qvel, self.act, self.ctrl, self.I, self.W, self.P, self.seq, self.noise, self.rows
+        )
+
+    def first(self, g: int) -> int:
+        """Sample ``g`` with the controller's reset from its measurement in between."""
+        self.call(MEASURE, g)
+        meas = Measurement._make(self.W[W_MEAS : W_MEAS + 6].tolist())
+        c = self.controller
+        c.reset(meas)
+        if type(c) is CascadeController:
+            self.W[W_S : W_S + N_STATE] = c._fused.s
+        else:
+            self.W[W_S + S_MOTION] = c.state[0]
+        return self.call(CONTROL, g)
+
+    def finish(self, n_done: int) -> int:
+        """Copy the rows into the recorder and the state into the controller; rows recorded."""
+        n_rows = int(self.I[I_ROWS])
+        self.buf.extend(self.rows[:n_rows])
+        c = self.controller
+        if n_done:
+            diag = tuple(self.W[W_DIAG : W_DIAG + len(DIAGNOSTIC_NAMES)].tolist())
+            if type(c) is CascadeController:
+                c._fused.s[:] = self.W[W_S : W_S + N_STATE]
+                c._fused.values = diag
+            else:
+                c.state = type(c.state)(float(self.W[W_S + S_MOTION]))
+                c._diag = dict(zip(DIAGNOSTIC_NAMES, diag))
+        return n_rows
+
+    def diverged(self, g: int) -> SimulationDiverged | None:
+        """Plant.advance's check after the physics steps of sample ``g``."""
+        p = self.plant
+        qn, qdn = self.qpos.item(p._kq), self.qvel.item(p._kd)
+        a, pmax = p._a, p._pmax
+        p1n, p2n = self.act.item(a), self.act.item(a + 1)
+        if math.isfinite(qn) and math.isfinite(qdn) and p1n < pmax and p2n < pmax:
+            return None
+        t_next = (g - p._k0) * p.sample_time_s + p.sample_time_s
+        return SimulationDiverged(
+            f"plant diverged at t = {t_next:.4f} s: q = {qn:.6g} rad, "
+            f"qdot = {qdn:.6g} rad/s, P1 = {p1n:.6g} Pa, P2 = {p2n:.6g} Pa "
+            f"(limit {pmax:g} Pa), u = {self.W.item(W_U):.4g}"
+        )
+
+    def bad_command(self, g: int) -> SimulationDiverged:
+        p = self.plant
+        t = (g - p._k0) * p.sample_time_s
+        return SimulationDiverged(f"controller returned u = {self.W.item(W_BAD_U)} at t = {t:.4f} s")
+
+
+def run(
+    plant: Plant,
+    controller: Any,
+    buf: TrajectoryBuffer,
+    n_ticks: int,
+    n_settle: int,
+    record_poses: bool,
+    progress: Callable[[float], None] | None,
+) -> tuple[str, str, int, int]:
+    """The loop of :func:`exo_mj.sim.simulate` on a reset, entered plant, with the same
+    statuses, messages, progress calls and partial trajectories; returns (status, message,
+    settling samples done, rows recorded) as the readable loop leaves them."""
+    r = TickRun(plant, controller, buf, n_ticks, n_settle)
+    call, first, diverged = r.call, r.first, r.diverged
+    model, data, nstep, step = plant._model, plant.data, plant.substeps, mujoco.mj_step
+    both = MEASURE | CONTROL
+    poses = plant.poses_into if record_poses else None
+    status, message, k, settled, g = "completed", "ok", 0, 0, 0
+    every = max(1, n_ticks // 100)
+    try:
+        for settled in range(n_settle):  # unrecorded, the human still at q_h(0)
+            g = settled
+            if (first(g) if g == 0 else call(both, g)) != 0:
+                raise r.bad_command(g)
+            step(model, data, nstep=nstep)
+            exc = diverged(g)
+            if exc is not None:
+                raise exc
+        settled = n_settle
+        for k in range(n_ticks):
+            g = n_settle + k
+            if (first(g) if g == 0 else call(both, g)) != 0:
+                raise r.bad_command(g)
+            if poses is not None:
+                poses(*buf.pose_slots(k))
+            step(model, data, nstep=nstep)
+            exc = diverged(g)
+            if exc is not None:
+                raise exc
+            if progress is not None and k % every == 0:
+                progress(k / n_ticks)
+    except SimulationDiverged as exc:
+        status, message = "failed", str(exc) + ("" if settled == n_settle else " (during the settling pre-roll)")
+    except KeyboardInterrupt:
+        t_now = k * plant.sample_time_s if settled == n_settle else (settled - n_settle) * plant.sample_time_s
+        status, message = "interrupted", f"interrupted by the user at t = {t_now:.3f} s"
+    n_rows = r.finish(g + 1)
+    return status, message, settled, n_rows
