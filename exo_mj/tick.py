@@ -40,6 +40,7 @@ import numpy as np
 
 from . import jit
 from .control.cascade import CascadeController, TrackingController
+from .control.force_loop import zero_x1d
 from .control.fused import DIAGNOSTIC_NAMES, N_STATE, S_MOTION, cascade_arc_law, cascade_pid_law
 from .control.motion_loops import ARCMotionLoop, PIDFeedforwardLoop, arc_law, pid_law
 from .hydraulics import cylinder_torque_kernel, param_vector
@@ -51,16 +52,22 @@ from .trajectory import TrajectoryBuffer
 # Laws of the compiled tick (I[I_LAW]).
 LAW_CASCADE_ARC, LAW_CASCADE_PID, LAW_TRACK_ARC, LAW_TRACK_PID = range(4)
 
-# Mode bits of one compiled call: sample the sensors; update the controller, hold the command
-# and record the row.
-MEASURE, CONTROL = 1, 2
+# Mode bits of one compiled call, done in this order: check the state after the previous
+# sample's physics steps (Plant.advance's check); sample the sensors; update the controller,
+# hold the command and record the row.
+CHECK, MEASURE, CONTROL = 4, 1, 2
+# Results of one compiled call.
+OK, DIVERGED, BAD_COMMAND = 0, 1, 2
 
 # Integer vector I: MjData indices, layout and counters.
 (I_KQ, I_KD, I_HQ, I_HD, I_ACT, I_CYL, I_SETTLE, I_LAW, I_DELAY, I_RING, I_ROWS) = range(11)
-(I_PF, I_PR, I_PM, I_NV, I_PRM, I_END) = range(11, 17)  # offsets into P; I_END = len(P)
+# Offsets into W of the law parameters: force loop, filter, motion loop, nominal model,
+# hydraulics (cylinder torque), end.
+(I_PF, I_PR, I_PM, I_NV, I_PRM, I_END) = range(11, 17)
 N_I = 17
 
-# Float vector W: constants, sensor state, the current sample, controller state, delay ring.
+# Float vector W: constants, sensor state, the current sample, controller state, the last
+# diagnostics, the delay ring, then the law parameters (offsets I[I_PF:I_END+1]).
 (W_TS, W_RES, W_A, W_NF, W_NP, W_STIFF, W_VLIM, W_PMAX, W_QPREV, W_V, W_U, W_BAD_U) = range(12)
 W_SAMPLED = 12  #: 7 values: t, q, q_h, F_hm, P1, P2, x_v
 W_MEAS = 19  #: 6 values: the Measurement
@@ -70,15 +77,21 @@ W_RINGBUF = W_DIAG + len(DIAGNOSTIC_NAMES)  #: delay_samples values
 N_TRUTH = len(PlantTruth._fields)
 N_ROW = N_TRUTH + len(Measurement._fields) - 1 + len(DIAGNOSTIC_NAMES)
 
-# Columns of the per-sample input table `seq`: t_k, q_h(t_k), its rate, and (x1d, ẋ1d) for
-# the cascade or (x2d, ẋ2d) for tracking.
-N_SEQ = 5
+# Columns of the per-sample input table `seq`: t_k, q_h(t_k), its rate, (x1d, ẋ1d) for the
+# cascade or (x2d, ẋ2d) for tracking, and the standard normals of the force and pressure noise.
+N_SEQ = 8
 
 
-def _tick(mode, g, qpos, qvel, act, ctrl, I, W, P, seq, noise, rows):  # noqa: E741
-    """One sample ``g`` (settling samples first) of the loop; returns 0, or 2 when the
-    controller's command is not finite (then it is in W[W_BAD_U] and nothing is recorded)."""
+def _tick(mode, g, qpos, qvel, act, ctrl, I, W, seq, rows):  # noqa: E741
+    """The ``mode`` parts of sample ``g`` (settling samples first).  Returns OK; DIVERGED
+    when the state after the previous sample's steps fails the check (then nothing else is
+    done); BAD_COMMAND when the controller's command is not finite (then it is in W[W_BAD_U]
+    and nothing is held or recorded)."""
     ts = W[W_TS]
+    if mode & CHECK:
+        qn, qdn, pmax = qpos[I[I_KQ]], qvel[I[I_KD]], W[W_PMAX]
+        if not (math.isfinite(qn) and math.isfinite(qdn) and act[I[I_ACT]] < pmax and act[I[I_ACT] + 1] < pmax):
+            return DIVERGED
     if mode & MEASURE:
         t, qh = seq[g, 0], seq[g, 1]
         qpos[I[I_HQ]] = qh
@@ -97,16 +110,16 @@ def _tick(mode, g, qpos, qvel, act, ctrl, I, W, P, seq, noise, rows):  # noqa: E
         W[m], W[m + 1], W[m + 2], W[m + 3], W[m + 4], W[m + 5], W[m + 6] = t, q, qh, f, p1, p2, xv
         m = W_MEAS
         W[m], W[m + 1], W[m + 2] = t, qm, v
-        W[m + 3] = f + W[W_NF] * noise[g, 0]
-        W[m + 4] = p1 + W[W_NP] * noise[g, 1]
-        W[m + 5] = p2 + W[W_NP] * noise[g, 2]
+        W[m + 3] = f + W[W_NF] * seq[g, 5]
+        W[m + 4] = p1 + W[W_NP] * seq[g, 6]
+        W[m + 5] = p2 + W[W_NP] * seq[g, 7]
     if not mode & CONTROL:
-        return 0
+        return OK
     m = W_MEAS
     qm, v, fm, p1m, p2m = W[m + 1], W[m + 2], W[m + 3], W[m + 4], W[m + 5]
     s = W[W_S : W_S + N_STATE]
-    pf, pr = P[I[I_PF] : I[I_PR]], P[I[I_PR] : I[I_PM]]
-    pm, nv = P[I[I_PM] : I[I_NV]], P[I[I_NV] : I[I_PRM]]
+    pf, pr = W[I[I_PF] : I[I_PR]], W[I[I_PR] : I[I_PM]]
+    pm, nv = W[I[I_PM] : I[I_NV]], W[I[I_NV] : I[I_PRM]]
     ra, rb = seq[g, 3], seq[g, 4]
     law = I[I_LAW]
     nan = math.nan
@@ -129,7 +142,7 @@ def _tick(mode, g, qpos, qvel, act, ctrl, I, W, P, seq, noise, rows):  # noqa: E
     u = d[10]
     if not math.isfinite(u):
         W[W_BAD_U] = u
-        return 2
+        return BAD_COMMAND
     vlim = W[W_VLIM]
     u = vlim if u > vlim else (-vlim if u < -vlim else u)
     n_delay = I[I_DELAY]
@@ -146,13 +159,13 @@ def _tick(mode, g, qpos, qvel, act, ctrl, I, W, P, seq, noise, rows):  # noqa: E
         row = rows[k]
         row[0], row[1], row[2], row[3], row[4] = W[m], W[m + 1], qvel[I[I_KD]], W[m + 2], W[m + 3]
         row[5], row[6], row[7], row[8] = p1, p2, u, W[m + 6]
-        row[9] = cylinder_torque_kernel(p1, p2, P[I[I_PRM] : I[I_END]])
+        row[9] = cylinder_torque_kernel(p1, p2, W[I[I_PRM] : I[I_END]])
         for i in range(5):
             row[N_TRUTH + i] = W[W_MEAS + 1 + i]
         for i in range(11):
             row[N_TRUTH + 5 + i] = W[W_DIAG + i]
         I[I_ROWS] = k + 1
-    return 0
+    return OK
 
 
 _compiled: Any = None
@@ -177,10 +190,10 @@ def compiled_tick() -> Callable:
 def _make(source_digest: int, numba):
     body = _tick
 
-    def tick(mode, g, qpos, qvel, act, ctrl, I, W, P, seq, noise, rows):  # noqa: E741
+    def tick(mode, g, qpos, qvel, act, ctrl, I, W, seq, rows):  # noqa: E741
         if source_digest < 0:  # never true; ties the cache to the code of the tick and its laws
             W[0] = 0.0
-        return body(mode, g, qpos, qvel, act, ctrl, I, W, P, seq, noise, rows)
+        return body(mode, g, qpos, qvel, act, ctrl, I, W, seq, rows)
 
     return jit.compile_cached(lambda cache: numba.njit(cache=cache), tick)
 
@@ -198,7 +211,7 @@ def supported(plant: Plant, controller: Any) -> bool:
 
 
 class TickRun:
-    """The compiled loop of one reset :class:`Plant` and its controller (see :func:`run`)."""
+    """The arrays of the compiled loop for one reset :class:`Plant` and its controller (see :func:`run`)."""
 
     def __init__(self, plant: Plant, controller: Any, buf: TrajectoryBuffer, n_ticks: int, n_settle: int) -> None:
         if buf.column_names[:N_TRUTH] != PlantTruth._fields or len(buf.column_names) != N_ROW:
@@ -206,66 +219,62 @@ class TickRun:
         if tuple(controller.diagnostic_names) != DIAGNOSTIC_NAMES:
             raise ValueError("the compiled tick records the built-in diagnostics only")
         self.plant, self.controller, self.buf = plant, controller, buf
-        self.n_ticks, self.n_settle = n_ticks, n_settle
         n_total = n_settle + n_ticks
         d = plant.data
         self.qpos, self.qvel, self.act, self.ctrl = d.qpos, d.qvel, d.act, d.ctrl
         suite = plant._measure.__self__
         sp = suite.params
-        ts = plant.sample_time_s
-        k0 = plant._k0
+        ts, k0 = plant.sample_time_s, plant._k0
         times = [(k - k0) * ts for k in range(n_total)]  # Plant.measure's sampling instants
         seq = np.empty((n_total, N_SEQ))
         seq[:, 0] = times
         seq[:, 1] = plant._qh[:n_total]
         seq[:, 2] = plant._qh_vel[:n_total]
+        none = np.zeros(0)
         if type(controller) is CascadeController:
             f = controller._fused
             ref = f.force_loop.x1d
             law = LAW_CASCADE_ARC if f.arc else LAW_CASCADE_PID
-            params = list(f.params) + ([] if f.arc else [np.zeros(0)])
+            params = [*f.params] + ([] if f.arc else [none])
         else:
             ref = controller.reference
             ml = controller.motion_loop
             arc = type(ml) is ARCMotionLoop
             law = LAW_TRACK_ARC if arc else LAW_TRACK_PID
-            params = [np.zeros(0), np.zeros(0), ml.law_params, ml.nominal.vector if arc else np.zeros(0)]
-        seq[:, 3:5] = [tuple(map(float, ref(t))) for t in times]
-        self.seq = seq
+            params = [none, none, ml.law_params, ml.nominal.vector if arc else none]
+        if ref is zero_x1d:  # the default; its values are (0.0, 0.0)
+            seq[:, 3:5] = 0.0
+        else:  # the calls the readable loop makes, in its order
+            seq[:, 3:5] = [tuple(map(float, ref(t))) for t in times]
         blocks = -(-n_total // NOISE_BLOCK)  # SensorSuite's draws, in its order
-        self.noise = np.concatenate([suite.rng.standard_normal((NOISE_BLOCK, 3)) for _ in range(blocks)])
+        noise = np.concatenate([suite.rng.standard_normal((NOISE_BLOCK, 3)) for _ in range(blocks)])
+        seq[:, 5:8] = noise[:n_total]
+        self.seq = seq
         params.append(param_vector(plant.km.hyd))
-        offsets = np.cumsum([0] + [len(p) for p in params])
-        self.P = np.concatenate([np.asarray(p, dtype=np.float64) for p in params])
+        p0 = W_RINGBUF + max(plant.delay_samples, 1)
+        offsets = p0 + np.cumsum([0] + [len(p) for p in params])
+        W = np.zeros(offsets[-1])
+        W[p0:] = np.concatenate([np.asarray(p, dtype=np.float64) for p in params])
+        W[W_TS], W[W_RES], W[W_A] = ts, suite._res, suite._a
+        W[W_NF], W[W_NP], W[W_STIFF] = sp.force_noise_nm, sp.pressure_noise_pa, plant._stiff
+        W[W_VLIM], W[W_PMAX], W[W_QPREV], W[W_V] = plant._vlim, plant._pmax, suite._q_prev, suite._v
+        self.W = W
         km = plant.km
+        ids = km.plugin_ids
         self.I = np.zeros(N_I, dtype=np.int64)
-        ii = (km.knee_qpos, km.knee_dof, km.human_qpos, km.human_dof, km.plugin_ids.act_adr, km.plugin_ids.cylinder)
-        self.I[:6] = ii
+        self.I[: I_CYL + 1] = (km.knee_qpos, km.knee_dof, km.human_qpos, km.human_dof, ids.act_adr, ids.cylinder)
         self.I[I_SETTLE], self.I[I_LAW], self.I[I_DELAY] = n_settle, law, plant.delay_samples
         self.I[I_PF : I_END + 1] = offsets
-        self.W = np.zeros(W_RINGBUF + max(plant.delay_samples, 1))
-        self.W[:8] = (
-            ts,
-            suite._res,
-            suite._a,
-            sp.force_noise_nm,
-            sp.pressure_noise_pa,
-            plant._stiff,
-            plant._vlim,
-            plant._pmax,
-        )
-        self.W[W_QPREV], self.W[W_V] = suite._q_prev, suite._v
         self.rows = np.zeros((n_ticks, N_ROW))
         self.tick = compiled_tick()
-
-    def call(self, mode: int, g: int) -> int:
-        return self.tick(
-            mode, g, self.qpos, self.qvel, self.act, self.ctrl, self.I, self.W, self.P, self.seq, self.noise, self.rows
-        )
+        self.started = False  # whether the controller was reset and updated
+        self.args = (self.qpos, self.qvel, self.act, self.ctrl, self.I, self.W, self.seq, self.rows)
 
     def first(self, g: int) -> int:
         """Sample ``g`` with the controller's reset from its measurement in between."""
-        self.call(MEASURE, g)
+        tick, args = self.tick, self.args
+        tick(MEASURE, g, *args)
+        self.started = True
         meas = Measurement._make(self.W[W_MEAS : W_MEAS + 6].tolist())
         c = self.controller
         c.reset(meas)
@@ -273,14 +282,14 @@ class TickRun:
             self.W[W_S : W_S + N_STATE] = c._fused.s
         else:
             self.W[W_S + S_MOTION] = c.state[0]
-        return self.call(CONTROL, g)
+        return tick(CONTROL, g, *args)
 
-    def finish(self, n_done: int) -> int:
+    def finish(self) -> int:
         """Copy the rows into the recorder and the state into the controller; rows recorded."""
         n_rows = int(self.I[I_ROWS])
         self.buf.extend(self.rows[:n_rows])
         c = self.controller
-        if n_done:
+        if self.started:
             diag = tuple(self.W[W_DIAG : W_DIAG + len(DIAGNOSTIC_NAMES)].tolist())
             if type(c) is CascadeController:
                 c._fused.s[:] = self.W[W_S : W_S + N_STATE]
@@ -290,25 +299,23 @@ class TickRun:
                 c._diag = dict(zip(DIAGNOSTIC_NAMES, diag))
         return n_rows
 
-    def diverged(self, g: int) -> SimulationDiverged | None:
-        """Plant.advance's check after the physics steps of sample ``g``."""
+    def error(self, code: int, g: int) -> SimulationDiverged:
+        """The readable loop's exception for a failure of sample ``g``: its command
+        (BAD_COMMAND) or the state after its physics steps (DIVERGED)."""
         p = self.plant
+        if code == BAD_COMMAND:
+            t = (g - p._k0) * p.sample_time_s
+            return SimulationDiverged(f"controller returned u = {self.W.item(W_BAD_U)} at t = {t:.4f} s")
+        # DIVERGED: Plant.advance's message
         qn, qdn = self.qpos.item(p._kq), self.qvel.item(p._kd)
         a, pmax = p._a, p._pmax
         p1n, p2n = self.act.item(a), self.act.item(a + 1)
-        if math.isfinite(qn) and math.isfinite(qdn) and p1n < pmax and p2n < pmax:
-            return None
         t_next = (g - p._k0) * p.sample_time_s + p.sample_time_s
         return SimulationDiverged(
             f"plant diverged at t = {t_next:.4f} s: q = {qn:.6g} rad, "
             f"qdot = {qdn:.6g} rad/s, P1 = {p1n:.6g} Pa, P2 = {p2n:.6g} Pa "
             f"(limit {pmax:g} Pa), u = {self.W.item(W_U):.4g}"
         )
-
-    def bad_command(self, g: int) -> SimulationDiverged:
-        p = self.plant
-        t = (g - p._k0) * p.sample_time_s
-        return SimulationDiverged(f"controller returned u = {self.W.item(W_BAD_U)} at t = {t:.4f} s")
 
 
 def run(
@@ -320,42 +327,49 @@ def run(
     record_poses: bool,
     progress: Callable[[float], None] | None,
 ) -> tuple[str, str, int, int]:
-    """The loop of :func:`exo_mj.sim.simulate` on a reset, entered plant, with the same
-    statuses, messages, progress calls and partial trajectories; returns (status, message,
-    settling samples done, rows recorded) as the readable loop leaves them."""
+    """The loop of :func:`exo_mj.sim.simulate` on a reset, entered plant, with its statuses,
+    messages, progress calls and partial trajectories; returns (status, message, settling
+    samples done, rows recorded) as the readable loop leaves them.
+
+    Sample g's call first checks the state after sample g − 1's physics steps; a failure
+    found there counts as sample g − 1's, as in the readable loop, where Plant.advance raises.
+    """
     r = TickRun(plant, controller, buf, n_ticks, n_settle)
-    call, first, diverged = r.call, r.first, r.diverged
+    tick, args, first = r.tick, r.args, r.first
     model, data, nstep, step = plant._model, plant.data, plant.substeps, mujoco.mj_step
-    both = MEASURE | CONTROL
+    check_all = CHECK | MEASURE | CONTROL
     poses = plant.poses_into if record_poses else None
-    status, message, k, settled, g = "completed", "ok", 0, 0, 0
+    status, message, k, settled = "completed", "ok", 0, 0
     every = max(1, n_ticks // 100)
     try:
         for settled in range(n_settle):  # unrecorded, the human still at q_h(0)
-            g = settled
-            if (first(g) if g == 0 else call(both, g)) != 0:
-                raise r.bad_command(g)
+            code = first(settled) if settled == 0 else tick(check_all, settled, *args)
+            if code == DIVERGED:  # found after the previous sample's steps: that sample failed
+                settled -= 1
+            if code:
+                raise r.error(code, settled)
             step(model, data, nstep=nstep)
-            exc = diverged(g)
-            if exc is not None:
-                raise exc
+        if n_settle and tick(CHECK, n_settle, *args):
+            settled = n_settle - 1
+            raise r.error(DIVERGED, settled)
         settled = n_settle
         for k in range(n_ticks):
             g = n_settle + k
-            if (first(g) if g == 0 else call(both, g)) != 0:
-                raise r.bad_command(g)
+            code = first(g) if g == 0 else tick(check_all if k else MEASURE | CONTROL, g, *args)
+            if code:
+                raise r.error(code, g - 1 if code == DIVERGED else g)
             if poses is not None:
                 poses(*buf.pose_slots(k))
             step(model, data, nstep=nstep)
-            exc = diverged(g)
-            if exc is not None:
-                raise exc
             if progress is not None and k % every == 0:
+                if tick(CHECK, g + 1, *args):  # progress only after a sample that passed
+                    raise r.error(DIVERGED, g)
                 progress(k / n_ticks)
+        if tick(CHECK, n_settle + n_ticks, *args):
+            raise r.error(DIVERGED, n_settle + n_ticks - 1)
     except SimulationDiverged as exc:
         status, message = "failed", str(exc) + ("" if settled == n_settle else " (during the settling pre-roll)")
     except KeyboardInterrupt:
         t_now = k * plant.sample_time_s if settled == n_settle else (settled - n_settle) * plant.sample_time_s
         status, message = "interrupted", f"interrupted by the user at t = {t_now:.3f} s"
-    n_rows = r.finish(g + 1)
-    return status, message, settled, n_rows
+    return status, message, settled, r.finish()
