@@ -7,7 +7,9 @@
 * closed loop: the full loop of exo_mj.sim (FARC+C3 at 100 Hz, sensors, recording) as a
   user gets it: the native plugin and the fused native controller if numba loads, else the
   Python plugin and the fused Python controller (``closed_loop_py_us_per_step``: the
-  readable path, Python plugin and generic controller);
+  readable path, Python plugin and generic controller); with numba each sample's work but
+  the physics runs as one compiled call (:mod:`exo_mj.tick`), and
+  ``closed_loop_readable_vs_raw`` is the same loop on the readable loop of exo_mj.sim;
 * the same closed loop with the generic (Python) composition of the cascade instead of the
   fused native one (``closed_loop_generic_controller_vs_raw``);
 * recording overhead: the closed loop recording poses for the 3D view against not recording
@@ -21,6 +23,9 @@
 * work-precision (``precision=True``, :func:`work_precision_fields`): for each physics step of
   :data:`exo_mj.precision.STEPS_S`, the plant's error against Radau on Eq. 1, the largest change
   of a Table 1 row against the finest step, and the closed loop's cost (:mod:`exo_mj.precision`);
+* Monte Carlo estimate (:func:`monte_carlo_estimate`): the cost of one 40 s Set3 run as a
+  sweep worker makes it, and from it and the 2-worker speed-up the minutes for 10,000 runs
+  on two local workers (``mc_minutes_10k_2_workers``);
 * sweep throughput: :func:`sweep_throughput`, steady-state runs/s with 1 and 2 worker
   processes, alternating pool sizes over ``sweep_repeats`` sweeps; the speed-up is the
   median of the per-repeat ratios.  The sweep always uses the embedded model
@@ -129,6 +134,30 @@ def cold_startup_seconds() -> float:
 
 
 # --------------------------------------------------------------------------- sweep throughput
+
+
+#: Runs and duration of the Monte Carlo study that ``mc_minutes_10k_2_workers`` estimates.
+MC_RUNS, MC_RUN_DURATION_S = 10_000, 40.0
+
+
+def monte_carlo_estimate(speedup_2_workers: float, repeats: int = 3) -> dict[str, float]:
+    """Per-run cost of one 40 s Set3 FARC+C3 run as a sweep worker makes it (controller and
+    human built, no poses; the model loaded once), the median of ``repeats`` runs after one
+    warm-up [s], and from it the wall time of :data:`MC_RUNS` such runs on two local workers,
+    mc_minutes_10k_2_workers = MC_RUNS · per-run cost / (2-worker speed-up · 60 s/min); NaN
+    without a measured speed-up."""
+    cfg = configure("set3", duration_s=MC_RUN_DURATION_S)
+    costs = []
+    for _ in range(repeats + 1):
+        t0 = time.perf_counter()
+        km, controller, human = build_experiment(cfg, shared_model=True)
+        simulate(km, controller, human, duration_s=MC_RUN_DURATION_S, record_poses=False)
+        costs.append(time.perf_counter() - t0)
+    per_run = statistics.median(costs[1:])
+    return {
+        "mc_run_s": per_run,
+        "mc_minutes_10k_2_workers": MC_RUNS * per_run / (speedup_2_workers * 60.0),
+    }
 
 
 def _warm_worker(duration_s: float) -> float:
@@ -283,12 +312,21 @@ def run_bench(
     cfg = configure("set3", duration_s=seconds)
     human = human_motion(cfg.seed, seconds)
 
-    def closed(fast_plugin: bool, record_poses: bool, fused: bool = True):
+    def closed(fast_plugin: bool, record_poses: bool, fused: bool = True, tick: bool | None = None):
         def run():
             # fused: the default controller path (native if numba loads, else Python);
-            # fused=False: the generic composition of the components' step methods.
+            # fused=False: the generic composition of the components' step methods;
+            # tick: the compiled tick if it supports the loop (None) or the readable loop (False).
             ctrl = make_controller("farc", "c3", km.hyd, fused=fused)
-            simulate(km, ctrl, human, duration_s=seconds, record_poses=record_poses, native_plugin=fast_plugin)
+            simulate(
+                km,
+                ctrl,
+                human,
+                duration_s=seconds,
+                record_poses=record_poses,
+                native_plugin=fast_plugin,
+                native_tick=tick,
+            )
 
         return run
 
@@ -299,6 +337,7 @@ def run_bench(
     variants |= {
         "closed": closed(fast, True),
         "closed_nopose": closed(fast, False),
+        "closed_readable": closed(fast, True, tick=False),
         "closed_generic": closed(fast, True, fused=False),
         "plant": plant(False),
         "closed_python": closed(False, True, fused=False),
@@ -333,6 +372,8 @@ def run_bench(
         "closed_loop_vs_raw": ratio("closed", "raw"),
         "closed_loop_vs_raw_q1": q1,
         "closed_loop_vs_raw_q3": q3,
+        "closed_loop_tick": "compiled (exo_mj.tick)" if fast else "readable (numba not installed or not loading)",
+        "closed_loop_readable_vs_raw": ratio("closed_readable", "raw"),
         "closed_loop_vs_plant": ratio("closed", "fast_plant" if fast else "plant"),
         "closed_loop_generic_controller_vs_raw": ratio("closed_generic", "raw"),
         "repeats": repeats,
@@ -348,6 +389,7 @@ def run_bench(
         out |= memory_mib()
     if sweep_runs > 0:
         out |= _sweep(sweep_runs, sweep_duration_s, sweep_repeats)
+    out |= monte_carlo_estimate(out.get("sweep_speedup_2_workers", math.nan))
     if precision:
         out |= work_precision_fields(model_path, precision_duration_s)
     return out
@@ -389,6 +431,7 @@ TARGETS: tuple[tuple[str, str, float, str], ...] = (
     ("closed_loop_vs_raw", "<=", 1.3, "closed loop vs raw mj_step"),
     ("sweep_speedup_2_workers", ">=", 1.8, "sweep speed-up with 2 workers"),
     ("recording_overhead", "<=", 0.10, "recording overhead (fraction)"),
+    ("mc_minutes_10k_2_workers", "<=", 10.0, "10,000 Set3 runs of 40 s on 2 workers [min]"),
 )
 
 

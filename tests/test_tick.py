@@ -11,8 +11,8 @@ import math
 
 import numpy as np
 import pytest
-
 from conftest import default_xml, set_numeric
+
 from exo_mj import tick
 from exo_mj.control import make_controller
 from exo_mj.experiments import TABLE1, build_experiment, configure
@@ -62,7 +62,12 @@ def _both(make, **kw):
 
 def _assert_same(a, b):
     (ra, ca, pa), (rb, cb, pb) = a, b
-    assert (ra.status, ra.message, ra.physics_steps, ra.settle_s) == (rb.status, rb.message, rb.physics_steps, rb.settle_s)
+    assert (ra.status, ra.message, ra.physics_steps, ra.settle_s) == (
+        rb.status,
+        rb.message,
+        rb.physics_steps,
+        rb.settle_s,
+    )
     ta, tb = ra.trajectory, rb.trajectory
     assert sorted(ta.columns) == sorted(tb.columns)
     for name in ta.columns:
@@ -106,23 +111,25 @@ def test_poses_seed_delay_and_no_settling(settle_s):
 
 
 def _stiff_human_model(tmp_path):
-    """A 5000 N·m/rad human spring pressing 1 rad against the knee compresses chamber 1 past a
-    4.7 MPa limit: the plant is declared diverged within a few samples."""
+    """A 300 N·m/rad human spring pressing 0.3 rad against the knee compresses chamber 1 past a
+    4.7 MPa limit: the plant is declared diverged after a few samples."""
     path = tmp_path / "stiff.xml"
     path.write_text(set_numeric(default_xml(), "hyd_max_pressure_pa", "4.7e6"))
-    return load_model(path, interface_stiffness_nm_rad=5000.0)
+    return load_model(path, interface_stiffness_nm_rad=300.0)
 
 
 @pytest.mark.parametrize("settle_s", [0.0, 2.0])
 def test_divergence_ends_both_loops_alike(tmp_path, settle_s):
     """Diverging after t = 0 or during the settling pre-roll: same status, message and rows."""
+
     def make():
         km = _stiff_human_model(tmp_path)
-        return km, make_controller("farc", "c3", km.hyd), Hold(1.0)
+        return km, make_controller("farc", "c3", km.hyd), Hold(0.3)
 
     a, b = _both(make, duration_s=1.0, q0_rad=0.0, settle_s=settle_s, record_poses=False)
     assert a[0].status == "failed" and "diverged at t =" in a[0].message
     assert ("settling" in a[0].message) == (settle_s > 0)
+    assert a[0].physics_steps > 40  # not in the first sample: the check inside a later call
     _assert_same(a, b)
 
 
