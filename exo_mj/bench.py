@@ -25,14 +25,16 @@
   of a Table 1 row against the finest step, and the closed loop's cost (:mod:`exo_mj.precision`);
 * Monte Carlo estimate (:func:`monte_carlo_estimate`): the cost of one 40 s Set3 run as a
   sweep worker makes it, and from it and the 2-worker speed-up the minutes for 10,000 runs
-  on two local workers (``mc_minutes_10k_2_workers``);
+  on two local workers (``mc_minutes_10k_2_workers``, with the sweep);
 * sweep throughput: :func:`sweep_throughput`, steady-state runs/s with 1 and 2 worker
   processes, alternating pool sizes over ``sweep_repeats`` sweeps; the speed-up is the
   median of the per-repeat ratios.  The sweep always uses the embedded model
   (``model_path`` applies to the other measurements).
 
 What the closed-loop runs include: everything :func:`exo_mj.sim.simulate` does, from
-building the controller to returning the trajectory.  Not included: loading the model and
+building the controller to returning the trajectory, the settling pre-roll
+(:data:`exo_mj.sim.SETTLE_S`) included; they are compared with the other variants per physics
+step actually taken.  Not included: loading the model and
 building the human motion (done once, as a sweep worker does), and, because ``simulate``
 reuses the model's MjData, building an MjData (which a single ``exo-mj run`` pays once, a
 small fraction of a microsecond per physics step of a 2 s run).
@@ -66,7 +68,7 @@ from .experiments import build_experiment, configure, human_motion
 from .jit import native_usable
 from .model import load_model, make_plugin
 from .parallel import LocalExecutor
-from .sim import initial_state, simulate
+from .sim import SETTLE_S, initial_state, simulate
 from .sweep import SweepConfig, parse_sweep, run_sweep
 
 _STARTUP_PYTHON = "import exo_mj.sim, exo_mj.control"
@@ -140,7 +142,7 @@ def cold_startup_seconds() -> float:
 MC_RUNS, MC_RUN_DURATION_S = 10_000, 40.0
 
 
-def monte_carlo_estimate(speedup_2_workers: float, repeats: int = 3) -> dict[str, float]:
+def monte_carlo_estimate(speedup_2_workers: float, model_path=None, repeats: int = 3) -> dict[str, float]:
     """Per-run cost of one 40 s Set3 FARC+C3 run as a sweep worker makes it (controller and
     human built, no poses; the model loaded once), the median of ``repeats`` runs after one
     warm-up [s], and from it the wall time of :data:`MC_RUNS` such runs on two local workers,
@@ -150,7 +152,7 @@ def monte_carlo_estimate(speedup_2_workers: float, repeats: int = 3) -> dict[str
     costs = []
     for _ in range(repeats + 1):
         t0 = time.perf_counter()
-        km, controller, human = build_experiment(cfg, shared_model=True)
+        km, controller, human = build_experiment(cfg, model_path=model_path, shared_model=True)
         simulate(km, controller, human, duration_s=MC_RUN_DURATION_S, record_poses=False)
         costs.append(time.perf_counter() - t0)
     per_run = statistics.median(costs[1:])
@@ -283,7 +285,8 @@ def run_bench(
 ) -> dict[str, Any]:
     """Measure the plant and the loop (see the module docstring).
 
-    ``startup=False`` skips the fresh-interpreter start-up timing, ``sweep_runs=0`` the sweep;
+    ``startup=False`` skips the fresh-interpreter start-up timing, ``sweep_runs=0`` the sweep
+    and the Monte Carlo estimate built on its speed-up;
     each sweep run simulates ``sweep_duration_s`` (Set3 FARC+C3, a different human seed each).
     ``precision=True`` adds the work-precision diagram (:func:`work_precision_fields`), its
     Table 1 rows ``precision_duration_s`` long (None: the rows' own 40 s).
@@ -294,6 +297,9 @@ def run_bench(
     m = km.model
     d = mujoco.MjData(m)
     steps = int(round(seconds / km.dt_s))
+    # The closed loop also steps through the settling pre-roll: per-step figures and ratios
+    # divide each variant's time by the physics steps it takes.
+    closed_steps = int(round((seconds + SETTLE_S) / km.dt_s))
     fast = native_usable()
 
     def raw():
@@ -346,19 +352,22 @@ def run_bench(
     for fn in variants.values():
         fn()
     times = _interleaved_times(variants, repeats)
-    us = {k: statistics.median(v) / steps * 1e6 for k, v in times.items()}
+    n_steps = {k: closed_steps if k.startswith("closed") else steps for k in times}
+    per_step = {k: [t / n_steps[k] for t in v] for k, v in times.items()}
+    us = {k: statistics.median(v) * 1e6 for k, v in per_step.items()}
 
     def ratio(num: str, den: str) -> float:
-        """Median over repeats of the within-repeat ratio num/den."""
-        return statistics.median(a / b for a, b in zip(times[num], times[den]))
+        """Median over repeats of the within-repeat ratio num/den, per physics step."""
+        return statistics.median(a / b for a, b in zip(per_step[num], per_step[den]))
 
     raw_us, plant_us, closed_us = us["raw"], us["plant"], us["closed"]
     fast_us = us.get("fast_plant", math.nan)
-    loop_ratios = sorted(a / b for a, b in zip(times["closed"], times["raw"]))
+    loop_ratios = sorted(a / b for a, b in zip(per_step["closed"], per_step["raw"]))
     q1, _, q3 = statistics.quantiles(loop_ratios, n=4) if repeats >= 2 else (math.nan,) * 3
 
     out: dict[str, float | int | str] = {
         "physics_steps_per_run": steps,
+        "closed_loop_physics_steps_per_run": closed_steps,
         "timestep_s": km.dt_s,
         "plugin": "native (numba cfunc)" if fast else "python (numba not installed or not loading)",
         "controller": make_controller("farc", "c3", km.hyd).update_path,
@@ -378,7 +387,7 @@ def run_bench(
         "closed_loop_generic_controller_vs_raw": ratio("closed_generic", "raw"),
         "repeats": repeats,
         "recording_overhead": ratio("closed", "closed_nopose") - 1.0,
-        "realtime_factor_closed_loop": 1e6 / (closed_us * steps / seconds) if closed_us > 0 else math.nan,
+        "realtime_factor_closed_loop": 1e6 * km.dt_s / closed_us if closed_us > 0 else math.nan,
     }
     if startup:
         out["startup_python_s"] = startup_seconds(_STARTUP_PYTHON, 3)
@@ -389,7 +398,7 @@ def run_bench(
         out |= memory_mib()
     if sweep_runs > 0:
         out |= _sweep(sweep_runs, sweep_duration_s, sweep_repeats)
-    out |= monte_carlo_estimate(out.get("sweep_speedup_2_workers", math.nan))
+        out |= monte_carlo_estimate(out["sweep_speedup_2_workers"], model_path)
     if precision:
         out |= work_precision_fields(model_path, precision_duration_s)
     return out

@@ -10,6 +10,10 @@ starts with plant and controller settled at the initial posture, as on a rig whe
 controller is on before a trial begins.  A
 diverging plant (non-finite state or a pressure above ``hyd_max_pressure_pa``) and Ctrl-C both
 end the run early with a partial trajectory and a status, never with lost data.
+
+This loop is the reference.  For the built-in cascade and Set1 tracker on the native plugin,
+:func:`simulate` runs the same loop with each sample's work but the physics step compiled
+(:mod:`exo_mj.tick`), bit-identical to this one; everything else runs here.
 """
 
 from __future__ import annotations

@@ -72,10 +72,12 @@ N_I = 17
 W_SAMPLED = 12  #: 7 values: t, q, q_h, F_hm, P1, P2, x_v
 W_MEAS = 19  #: 6 values: the Measurement
 W_S = 25  #: N_STATE values: the fused controller state
-W_DIAG = W_S + N_STATE  #: 11 values: the last diagnostics
-W_RINGBUF = W_DIAG + len(DIAGNOSTIC_NAMES)  #: delay_samples values
-N_TRUTH = len(PlantTruth._fields)
-N_ROW = N_TRUTH + len(Measurement._fields) - 1 + len(DIAGNOSTIC_NAMES)
+W_DIAG = W_S + N_STATE  #: N_DIAG values: the last diagnostics
+N_TRUTH = len(PlantTruth._fields)  #: row columns: the ground truth, then
+N_MEAS = len(Measurement._fields) - 1  #: the measurement but its time stamp, then
+N_DIAG = len(DIAGNOSTIC_NAMES)  #: the diagnostics
+N_ROW = N_TRUTH + N_MEAS + N_DIAG
+W_RINGBUF = W_DIAG + N_DIAG  #: delay_samples values
 
 # Columns of the per-sample input table `seq`: t_k, q_h(t_k), its rate, (x1d, ẋ1d) for the
 # cascade or (x2d, ẋ2d) for tracking, and the standard normals of the force and pressure noise.
@@ -160,10 +162,10 @@ def _tick(mode, g, qpos, qvel, act, ctrl, I, W, seq, rows):  # noqa: E741
         row[0], row[1], row[2], row[3], row[4] = W[m], W[m + 1], qvel[I[I_KD]], W[m + 2], W[m + 3]
         row[5], row[6], row[7], row[8] = p1, p2, u, W[m + 6]
         row[9] = cylinder_torque_kernel(p1, p2, W[I[I_PRM] : I[I_END]])
-        for i in range(5):
+        for i in range(N_MEAS):
             row[N_TRUTH + i] = W[W_MEAS + 1 + i]
-        for i in range(11):
-            row[N_TRUTH + 5 + i] = W[W_DIAG + i]
+        for i in range(N_DIAG):
+            row[N_TRUTH + N_MEAS + i] = W[W_DIAG + i]
         I[I_ROWS] = k + 1
     return OK
 
@@ -290,7 +292,7 @@ class TickRun:
         self.buf.extend(self.rows[:n_rows])
         c = self.controller
         if self.started:
-            diag = tuple(self.W[W_DIAG : W_DIAG + len(DIAGNOSTIC_NAMES)].tolist())
+            diag = tuple(self.W[W_DIAG : W_DIAG + N_DIAG].tolist())
             if type(c) is CascadeController:
                 c._fused.s[:] = self.W[W_S : W_S + N_STATE]
                 c._fused.values = diag

@@ -95,16 +95,18 @@ def test_bit_identical_to_the_readable_loop(experiment, high, low, delay, seed):
     _assert_same(a, b)
 
 
-@pytest.mark.parametrize("settle_s", [0.0, 0.37])
-def test_poses_seed_delay_and_no_settling(settle_s):
-    """Poses recorded, a three-sample delay, seed 3, and a pre-roll of 0 or 37 samples (not a
-    whole block of pre-drawn noise)."""
+@pytest.mark.parametrize("settle_s, with_initial_act", [(0.0, True), (0.37, False)])
+def test_poses_seed_delay_and_no_settling(settle_s, with_initial_act):
+    """Poses recorded, a three-sample delay, seed 3, and a pre-roll of 0 samples from given
+    chamber pressures and spool, or of 37 samples (not a whole block of pre-drawn noise)."""
+    ps = load_model().hyd.supply_pressure_pa
     a, b = _both(
         lambda: _experiment("set3", "farc", "c3"),
         duration_s=DURATION_S,
         seed=3,
         delay_samples=3,
         settle_s=settle_s,
+        initial_act=(0.4 * ps, 0.6 * ps, 0.05) if with_initial_act else None,
     )
     assert a[0].trajectory.body_pos_m.shape[0] == a[0].trajectory.n > 0
     _assert_same(a, b)
