@@ -15,7 +15,7 @@
 * recording overhead: the closed loop recording poses for the 3D view against not recording
   them (the per-tick trajectory is the loop's output and is always recorded);
 * start-up: a fresh interpreter importing what a run needs, plus loading the native plugin
-  callbacks and the native controller from numba's on-disk cache (``startup_s``;
+  callbacks, the native controller and the compiled tick from numba's on-disk cache (``startup_s``;
   ``startup_python_s`` without the native path) or, with an empty cache, compiling them
   (``startup_cold_s``, a first run);
 * memory (with the start-up measurements): peak resident memory of a fresh process before
@@ -73,7 +73,9 @@ from .sweep import SweepConfig, parse_sweep, run_sweep
 
 _STARTUP_PYTHON = "import exo_mj.sim, exo_mj.control"
 _STARTUP_FAST = (
-    _STARTUP_PYTHON + "; import exo_mj.fastpath as f; f.warm_up(); import exo_mj.control.native as c; c.warm_up()"
+    _STARTUP_PYTHON
+    + "; import exo_mj.fastpath as f; f.warm_up(); import exo_mj.control.native as c; c.warm_up()"
+    + "; import exo_mj.tick as t; t.compiled_tick()"
 )
 
 

@@ -117,6 +117,7 @@ def simulate(
         if native_tick and not fast:
             raise ParameterError("native_tick = True, but the compiled tick does not support this controller or plant")
         if fast:
+            _tick().compiled_tick()  # compiled or loaded from numba's cache once per process, untimed
             t_wall = time.perf_counter()
             status, message, settled, _ = _tick().run(plant, controller, buf, n_ticks, n_settle, record_poses, progress)
         else:

@@ -13,8 +13,8 @@ operation, so the trajectories are bit-identical (tests/test_tick.py):
   :class:`~exo_mj.sensors.SensorSuite` (blocks of ``NOISE_BLOCK`` × 3 standard normals);
 * controller: the fused laws of :mod:`exo_mj.control.fused` (cascade) or the motion laws
   (Set1 tracking), the same functions the Python path calls; x1d(t) and the tracking
-  reference(t) are called in Python once per sample before the run, in sample order, with the
-  sampling instants the loop would pass;
+  reference(t), functions of t alone, are called in Python once per sample before the run, in
+  sample order, with the sampling instants the loop would pass;
 * the command: non-finite → SimulationDiverged, saturation to ±valve_limit, the delay line as
   a ring of ``delay_samples`` commands (zeros first), as :meth:`Plant.hold`;
 * the row: :class:`~exo_mj.plant.PlantTruth`, the measurement and the diagnostics, in the
@@ -185,7 +185,12 @@ def compiled_tick() -> Callable:
 
         jit.register_jitable((_tick,))
         digest = jit.code_digest((_tick,)) ^ native_ctrl.SOURCE_DIGEST ^ PLUGIN_DIGEST
-        _compiled = _make(digest, numba)
+        compiled = _make(digest, numba)
+        if hasattr(compiled, "compile"):  # not with NUMBA_DISABLE_JIT=1 (then a plain function)
+            vec, mat, ivec = numba.types.float64[::1], numba.types.float64[:, ::1], numba.types.int64[::1]
+            i64 = numba.types.int64
+            compiled.compile((i64, i64, vec, vec, vec, vec, ivec, vec, mat, mat))
+        _compiled = compiled
     return _compiled
 
 
