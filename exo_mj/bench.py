@@ -75,7 +75,7 @@ _STARTUP_PYTHON = "import exo_mj.sim, exo_mj.control"
 _STARTUP_FAST = (
     _STARTUP_PYTHON
     + "; import exo_mj.fastpath as f; f.warm_up(); import exo_mj.control.native as c; c.warm_up()"
-    + "; import exo_mj.tick as t; t.compiled_tick()"
+    + "; import exo_mj.tick as tk; tk.compiled_tick()"
 )
 
 
