@@ -82,6 +82,23 @@ def test_plant_edits_reach_the_plant_not_the_controller():
         assert nom.bulk_modulus_pa == 8.7e7  # the controller's own belief θ̂8, never the plant's
 
 
+def test_valve_datasheet_entries_and_derived_coefficients_are_sweepable():
+    """On the data-sheet model a sweep may set a data-sheet entry (the rated flow: the flow gain
+    follows, k = Q_r/sqrt(dp_r/2), exact) and a derived coefficient (the null leakage: it
+    replaces the derivation, exact), each a plant edit only."""
+    cfg = parse_sweep(
+        {
+            "sweep": {"experiment": "set3", "duration_s": 0.05},
+            "fixed": {"valve_rated_flow_m3_s": 8e-5, "hyd_null_leakage_m3_s_pa": 1e-13},
+        }
+    )
+    (params,) = cfg.runs("x")
+    km, ctrl, _, res = simulate_run(params)
+    assert res.status == "completed"
+    assert km.hyd.flow_gain_1 == 8e-5 / math.sqrt(km.valve_sheet.rated_dp_pa / 2)
+    assert km.hyd.null_leakage_m3_s_pa == 1e-13
+
+
 def test_random_mode_is_seeded_prefix_stable_and_in_bounds():
     """Same seed → same runs; more samples keep the first ones; adding a parameter leaves the
     others' draws unchanged; every draw lies in its range; each sample meets every grid point."""

@@ -3,8 +3,9 @@
 Three kinds of names:
 
 * the run's own (:data:`RUN_PARAMS`): the controller pair and the two seeds;
-* plant edits: :data:`PLANT_PARAMS` and the model's ``<numeric>`` names
-  (``exo_mj.params.HYD_NUMERIC_FIELDS``), all floats;
+* plant edits: :data:`PLANT_PARAMS`, the model's ``<numeric>`` names
+  (``exo_mj.params.HYD_NUMERIC_FIELDS``) and the valve's data-sheet entries
+  (``exo_mj.rig.DATASHEET_NUMERIC_FIELDS``), all floats;
 * controller gains: the init fields of the controller's components that
   ``make_controller`` accepts, found by :func:`controller_gain_types`.
 """
@@ -20,6 +21,7 @@ from ..control import ForceLoop, NominalModel, ReferenceFilter
 from ..control.cascade import HIGH_LEVEL, LOW_LEVEL
 from ..experiments import check_controller_names
 from ..params import HYD_NUMERIC_FIELDS, ParameterError
+from ..rig import DATASHEET_NUMERIC_FIELDS
 
 #: Parameters of the run itself (TOML value type).
 RUN_PARAMS: dict[str, str] = {"high": "str", "low": "str", "human_seed": "int", "noise_seed": "int"}
@@ -28,8 +30,8 @@ PLANT_PARAMS: tuple[str, ...] = ("payload_kg", "interface_stiffness_nm_rad", "va
 
 
 def is_plant_name(name: str) -> bool:
-    """True for a plant edit (PLANT_PARAMS or a model <numeric> name)."""
-    return name in PLANT_PARAMS or name in HYD_NUMERIC_FIELDS
+    """True for a plant edit (PLANT_PARAMS, a model <numeric> name or a valve data-sheet entry)."""
+    return name in PLANT_PARAMS or name in HYD_NUMERIC_FIELDS or name in DATASHEET_NUMERIC_FIELDS
 
 
 def plant_names() -> list[str]:
