@@ -40,13 +40,14 @@ matches the interval-mean flows; both sides are filtered with L.
 
 The paper's own model has neither leakage nor spool dynamics.  Its βe row (Eq. 2, the
 A1·ẋ4 − A2·ẋ5 row with the constant θ9) is fitted as well and reported under
-``bulk_modulus_variants``.  On this plant the flows that the leakages carry are far larger
-than the compression flow V/βe·Ṗ.  In the leak-free model they remain in the regressor
+``bulk_modulus_variants``.  Near null, where an excitation spends much of its time, even a
+servo valve's null leakage carries a flow comparable to the compression flow V/βe·Ṗ.  In the
+leak-free model that flow remains in the regressor
 (valve flow plus piston flow no longer balance), where they vary with the load pressure but
 not with Ṗ; least squares then shrinks θ8 towards zero (omitted-variable bias), and the
 constant θ9 cannot absorb a pressure-dependent flow.  The paper's βe is therefore not
-identifiable on a leaky plant with its own model: it comes out far too low, of either
-sign.  The variant with leakage but without the spool lag shows what neglecting the valve
+identifiable with its own model on a plant that leaks at all: it comes out far too low, of
+either sign.  The variant with leakage but without the spool lag shows what neglecting the valve
 dynamics alone costs (also downwards: the spool lag looks like extra compliance).
 
 95 % intervals: moving-block bootstrap of the regression rows (pairs of left side and
