@@ -167,22 +167,32 @@ def test_replay_holds_valve_samples(tmp_path, capsys):
 
 def test_ctrl_c_flushes_partial_outputs(tmp_path):
     """SIGINT mid-run: exit 130, result.json says "interrupted", the CSV and the .rrd hold the
-    rows simulated so far."""
-    out = tmp_path / "int"
+    rows simulated so far.  A 600 s run takes only a few seconds, so the signal is sent a
+    moment after result.json says "running" (the loop starts about a second later), and again
+    later if the first one came before the loop or after its end."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "exo_mj.cli", "run", "--experiment", "set2", "--duration", "600", "--out", str(out)],
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-        env=env,
-    )
-    deadline = time.time() + 60
-    while not out.exists() and time.time() < deadline:
-        time.sleep(0.05)
-    time.sleep(3.0)  # the loop is running by now (model load and plugin set-up take ≈ 1 s after mkdir)
-    proc.send_signal(signal.SIGINT)
-    stdout, stderr = proc.communicate(timeout=60)
+    for attempt, wait_s in enumerate((1.0, 0.5, 1.5, 2.5)):
+        out = tmp_path / f"int{attempt}"
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "exo_mj.cli", "run", "--experiment", "set2", "--duration", "600", "--out", str(out)],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.PIPE,
+            text=True,
+            env=env,
+        )
+        deadline = time.time() + 60
+        while time.time() < deadline and proc.poll() is None:
+            try:
+                if json.loads((out / "result.json").read_text())["status"] == "running":
+                    break
+            except (OSError, ValueError, KeyError):
+                pass
+            time.sleep(0.02)
+        time.sleep(wait_s)
+        proc.send_signal(signal.SIGINT)
+        stdout, stderr = proc.communicate(timeout=60)
+        if proc.returncode == 130 and (out / "timeseries.csv").exists():
+            break
     assert proc.returncode == 130, stderr
     res = json.loads((out / "result.json").read_text())
     assert res["status"] == "interrupted"

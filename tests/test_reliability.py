@@ -21,6 +21,7 @@ import pytest
 from exo_mj import signals
 from exo_mj.cli import EXIT_WRITE_ERROR, main
 from exo_mj.files import DirLock
+from exo_mj.model import DEFAULT_MODEL_PATH
 from exo_mj.record import read_timeseries_csv
 
 PY = [sys.executable, "-m", "exo_mj.cli"]
@@ -73,7 +74,12 @@ def test_two_concurrent_runs_one_refused_the_other_whole(tmp_path):
     """The issue's reproduction: two `exo-mj run` on one --out at the same time.  The first is a
     long run (stopped with SIGTERM afterwards), so the second surely starts while it runs."""
     out = tmp_path / "same"
-    first = subprocess.Popen([*PY, "run", "--experiment", "set3", "--duration", "600", "--no-rrd", "--out", str(out)],
+    # A 600 s run takes seconds at the default step; at a 1/16 ms step it takes long enough for
+    # the second command to start while it runs on any machine.
+    slow = tmp_path / "slow.xml"
+    slow.write_text(DEFAULT_MODEL_PATH.read_text().replace('timestep="0.0005"', 'timestep="0.0000625"'))
+    first = subprocess.Popen([*PY, "run", "--experiment", "set3", "--duration", "600", "--no-rrd",
+                              "--model", str(slow), "--out", str(out)],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
     _wait_for(lambda: _status(out) == "running", what="the first run to start")
     second = subprocess.run([*PY, "run", "--experiment", "set3", "--duration", "0.5", "--seed", "1", "--no-rrd",

@@ -256,7 +256,7 @@ def test_workers_die_within_seconds_of_a_kill_9_of_the_parent(tmp_path):
 
 def test_sigterm_to_the_sweep_parent_stops_like_ctrl_c(tmp_path):
     cfg = tmp_path / "s.toml"
-    cfg.write_text('[sweep]\nexperiment = "set3"\nduration_s = 1.0\n[grid]\nhuman_seed = [0, 1, 2, 3, 4, 5, 6, 7]\n')
+    cfg.write_text('[sweep]\nexperiment = "set3"\nduration_s = 10.0\n[grid]\nhuman_seed = [0, 1, 2, 3, 4, 5, 6, 7]\n')
     out = tmp_path / "sw"
     argv = [*PY, "sweep", str(cfg), "--out", str(out), "--workers", "1"]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)

@@ -227,7 +227,7 @@ def test_ctrl_c_keeps_finished_runs_and_resume_completes(tmp_path):
     """SIGINT to the process group (as a terminal sends it) mid-sweep: exit 130, every row
     written is whole, and the same command then completes with each id once."""
     cfg = tmp_path / "s.toml"
-    cfg.write_text('[sweep]\nexperiment = "set3"\nduration_s = 2.0\n[grid]\nhuman_seed = [0, 1, 2, 3, 4, 5]\n')
+    cfg.write_text('[sweep]\nexperiment = "set3"\nduration_s = 10.0\n[grid]\nhuman_seed = [0, 1, 2, 3, 4, 5]\n')
     out = tmp_path / "out"
     argv = [sys.executable, "-m", "exo_mj.cli", "sweep", str(cfg), "--out", str(out), "--workers", "1"]
     proc = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, start_new_session=True)
