@@ -103,22 +103,30 @@ def _add_render_view(sub) -> None:
     vw.add_argument("--human", choices=HUMAN_MOTIONS, default="smooth_random")
 
 
+def _render(args, run_dir, out, recording: bool = True):
+    """exo_mj.render.render_run with the video options of ``render`` and ``run --video``."""
+    from .render import render_run
+
+    return render_run(
+        run_dir,
+        out,
+        model_path=args.model,
+        fps=args.fps,
+        width=args.width,
+        height=args.height,
+        overlay=not args.no_overlay,
+        recording=recording,
+    )
+
+
 def _render_view_command(args) -> int:
     """exo-mj render / exo-mj view; a missing GL backend or display is one line and exit 2."""
-    from .render import NoGLBackend, render_run
+    from .render import NoGLBackend
     from .viewer import NoDisplay, view_experiment
 
     try:
         if args.command == "render":
-            out, frames = render_run(
-                args.run_dir,
-                args.out,
-                model_path=args.model,
-                fps=args.fps,
-                width=args.width,
-                height=args.height,
-                overlay=not args.no_overlay,
-            )
+            out, frames = _render(args, args.run_dir, args.out)
             from .render import video_recording_path
 
             print(f"{frames} frames -> {out}; Rerun: {video_recording_path(out)}")
@@ -145,19 +153,11 @@ def _render_view_command(args) -> int:
 def _run_video(args, code: int) -> int:
     """``run --video``: render the run just written (also a failed one's partial trajectory);
     a video that cannot be made is one line and exit 2, the run's outputs stay as written."""
-    from .render import NoGLBackend, RenderError, render_run
+    from .render import NoGLBackend, RenderError
 
     try:
-        out, frames = render_run(
-            args.out,
-            args.video,
-            model_path=args.model,
-            fps=args.fps,
-            width=args.width,
-            height=args.height,
-            overlay=not args.no_overlay,
-            recording=not args.no_rrd,  # the video's Rerun recording beside the MP4, with the run's id
-        )
+        # the video's Rerun recording beside the MP4, with the run's id, unless the run has none
+        out, frames = _render(args, args.out, args.video, recording=not args.no_rrd)
     except (NoGLBackend, RenderError) as exc:
         print(f"exo-mj: error: video not written: {' '.join(str(exc).split())}", file=sys.stderr)
         return 2

@@ -46,6 +46,30 @@ def chamber_volumes(
     return volume_1_m3 - area_1_m2 * s, volume_2_m3 + area_2_m2 * s
 
 
+def no_load_velocity_gain(
+    moment_arm_m: float,
+    area_1_m2: float,
+    area_2_m2: float,
+    flow_gain_1: float,
+    flow_gain_2: float,
+    supply_pressure_pa: float,
+    return_pressure_pa: float,
+) -> float:
+    """The valve's no-load knee speed per unit command |q̇|/u [rad/s] (what C1's VF inverts).
+
+    With u > 0 chamber 1 is fed from supply and chamber 2 drains to tank (q̇ < 0).  At no load
+    the cylinder exerts no torque, A1·P1 = A2·P2, and both lands pass the piston's flow:
+    kq1·√(Ps − P1)/A1 = kq2·√(P2 − Pr)/A2 = h·|q̇|.  Squared, this is linear in P1:
+    P1 = (kq1²·Ps/A1² + kq2²·Pr/A2²) / (kq1²/A1² + kq2²·A1/A2³).  Holds for matched and
+    symmetric spools alike.  The one formula, for the plant's figures (exo_mj.rig) and the
+    controller's nominal model alike.
+    """
+    c1 = flow_gain_1 * flow_gain_1 / (area_1_m2 * area_1_m2)
+    c2 = flow_gain_2 * flow_gain_2 / (area_2_m2 * area_2_m2)
+    p1 = (c1 * supply_pressure_pa + c2 * return_pressure_pa) / (c1 + c2 * area_1_m2 / area_2_m2)
+    return flow_gain_1 * math.sqrt(supply_pressure_pa - p1) / (area_1_m2 * moment_arm_m)
+
+
 @dataclass(frozen=True)
 class Range:
     """Closed or half-open admissible interval of a parameter."""

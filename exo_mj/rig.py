@@ -46,7 +46,7 @@ from .hydraulics import (
     pressure_rates_kernel,
     valve_flows_kernel,
 )
-from .params import HydraulicParams, ParameterError, Range, _check
+from .params import HydraulicParams, ParameterError, Range, _check, no_load_velocity_gain
 
 #: Rating pressure drop assumed when a model gives the flow gains directly [Pa]: 70 bar total
 #: (35 bar per land), the drop at which servo valves are usually rated.
@@ -181,22 +181,18 @@ def valve_figures(hp: HydraulicParams, rated_dp_pa: float | None = None) -> dict
 
 
 def no_load_velocity_gain_rad_s(hp: HydraulicParams) -> float:
-    """No-load knee speed per unit of valve command [rad/s per unit u].
-
-    With u > 0 chamber 1 is fed from supply and chamber 2 drains to tank (q̇ < 0).  At no load
-    the cylinder exerts no torque, A1·P1 = A2·P2, and both lands pass the piston's flow:
-    kq1·√(Ps − P1)/A1 = kq2·√(P2 − Pr)/A2 = h·|q̇|.  Solved for P1; holds for matched and
-    symmetric spools alike.  The paper's velocity feed-forward VF is the inverse of this gain.
-    """
-    h, a1, a2 = hp.moment_arm_m, hp.area_1_m2, hp.area_2_m2
-    k1, k2, ps, pr = hp.flow_gain_1, hp.flow_gain_2, hp.supply_pressure_pa, hp.return_pressure_pa
-
-    def balance(p1: float) -> float:
-        p2 = a1 * p1 / a2
-        return k1 * math.sqrt(max(ps - p1, 0.0)) / a1 - k2 * math.sqrt(max(p2 - pr, 0.0)) / a2
-
-    p1 = brentq(balance, pr * a2 / a1, ps, xtol=1e-6)
-    return k1 * math.sqrt(ps - p1) / (a1 * h)
+    """No-load knee speed per unit of valve command [rad/s per unit u]
+    (:func:`exo_mj.params.no_load_velocity_gain`); the paper's velocity feed-forward VF is the
+    inverse of this gain."""
+    return no_load_velocity_gain(
+        hp.moment_arm_m,
+        hp.area_1_m2,
+        hp.area_2_m2,
+        hp.flow_gain_1,
+        hp.flow_gain_2,
+        hp.supply_pressure_pa,
+        hp.return_pressure_pa,
+    )
 
 
 # -- equilibria and the oil-column mode --------------------------------------------------------

@@ -24,6 +24,7 @@ from typing import Any
 
 from exo_mj.params import HYD_RANGES, HydraulicParams, ParameterError, Range, _check
 from exo_mj.params import chamber_volumes as _chamber_volumes
+from exo_mj.params import no_load_velocity_gain as _no_load_velocity_gain
 
 #: Fields copied from :class:`~exo_mj.params.HydraulicParams` by ``from_hydraulics``
 #: (geometry and valve, which the designer knows from data sheets). βe is *not* copied: the
@@ -114,18 +115,17 @@ class NominalModel:
         return self.sigma_phi2(x2_rad)[1]
 
     def no_load_velocity_gain_rad_s(self) -> float:
-        """The valve's no-load knee speed per unit command |q̇|/u [rad/s] (what C1's VF inverts).
-
-        With u > 0 chamber 1 is fed and chamber 2 drains, and at no load A1·P1 = A2·P2. Both
-        lands pass the piston's flow, kq1·√(Ps − P1)/A1 = kq2·√(P2 − Pr)/A2 = h·|q̇|; squared,
-        this is linear in P1:  P1 = (kq1²·Ps/A1² + kq2²·Pr/A2²) / (kq1²/A1² + kq2²·A1/A2³).
-        Holds for matched and symmetric spools alike.
-        """
-        h, a1, a2 = self.moment_arm_m, self.area_1_m2, self.area_2_m2
-        c1 = self.flow_gain_1 * self.flow_gain_1 / (a1 * a1)
-        c2 = self.flow_gain_2 * self.flow_gain_2 / (a2 * a2)
-        p1 = (c1 * self.supply_pressure_pa + c2 * self.return_pressure_pa) / (c1 + c2 * a1 / a2)
-        return self.flow_gain_1 * math.sqrt(self.supply_pressure_pa - p1) / (a1 * h)
+        """The valve's no-load knee speed per unit command |q̇|/u [rad/s] (what C1's VF inverts;
+        :func:`exo_mj.params.no_load_velocity_gain`)."""
+        return _no_load_velocity_gain(
+            self.moment_arm_m,
+            self.area_1_m2,
+            self.area_2_m2,
+            self.flow_gain_1,
+            self.flow_gain_2,
+            self.supply_pressure_pa,
+            self.return_pressure_pa,
+        )
 
     def valve_gain_m2_s(
         self, x2_rad: float, p1_pa: float, p2_pa: float, opening_positive: bool, min_dp_pa: float
@@ -148,21 +148,7 @@ class NominalModel:
 # a few inputs in 10⁴, and the two paths must agree bit for bit.
 
 #: Fields of NominalModel.vector, in order (the N_* indices).
-VECTOR_FIELDS: tuple[str, ...] = (
-    "moment_arm_m",
-    "area_1_m2",
-    "area_2_m2",
-    "volume_1_m3",
-    "volume_2_m3",
-    "flow_gain_1",
-    "flow_gain_2",
-    "supply_pressure_pa",
-    "return_pressure_pa",
-    "valve_limit",
-    "inv_inertia_1_kg_m2",
-    "gravity_1_s2",
-    "bulk_modulus_pa",
-)
+VECTOR_FIELDS: tuple[str, ...] = (*GEOMETRY_FIELDS, "inv_inertia_1_kg_m2", "gravity_1_s2", "bulk_modulus_pa")
 N_H, N_A1, N_A2, N_VH1, N_VH2, N_KQ1, N_KQ2, N_PS, N_PR, N_LIMIT, N_INV_J, N_GRAV, N_BETA = range(13)
 
 
