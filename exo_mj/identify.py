@@ -75,6 +75,7 @@ import numpy as np
 import scipy.linalg
 from scipy import signal
 
+from . import signals
 from .argtypes import nonneg_int as _arg_seed
 from .argtypes import pos_float as _arg_seconds
 from .excitation import EXCITATIONS, ExcitationSpec, PositionLoop, valve_speed_gain_rad_s
@@ -259,7 +260,8 @@ def main(args: argparse.Namespace) -> int:
     except IdentificationError as exc:
         print(f"exo-mj: failed: {' '.join(str(exc).split())} (partial outputs written)", file=sys.stderr)
         return 1
-    print(summary_table(nominal))
+    with signals.deferred():  # nominal.json is written: a late stop request does not unmake the result
+        print(summary_table(nominal))
     return 0
 
 
@@ -351,7 +353,8 @@ def run_identify(
     mech = mechanical_fit(traj, km, ts, keep, rng)
     press = pressure_fits(traj, km, ts, keep, rng)
     nominal = _nominal_payload(km, spec, sensors, mech, press, result)
-    write_result_json(out / "nominal.json", nominal)
+    with signals.deferred():  # a stop request now waits: the identification is done
+        write_result_json(out / "nominal.json", nominal)
     return nominal
 
 

@@ -26,6 +26,8 @@ import warnings
 from collections.abc import Callable, Iterable
 from typing import Any
 
+from . import signals
+
 
 def numba_available() -> bool:
     """Whether numba is installed (without importing it)."""
@@ -67,7 +69,8 @@ def compile_cached(decorate: Callable[[bool], Callable], py_func: Callable) -> A
     ``decorate`` maps ``cache`` to a numba decorator, e.g. ``lambda cache: numba.njit(cache=cache)``.
     """
     try:
-        return decorate(cache=True)(py_func)
+        with signals.held():  # numba swallows a KeyboardInterrupt raised in its callbacks
+            return decorate(cache=True)(py_func)
     except RuntimeError as exc:  # numba: "cannot cache function ...: no locator available"
         if not _uncached:
             warnings.warn(
@@ -76,7 +79,17 @@ def compile_cached(decorate: Callable[[bool], Callable], py_func: Callable) -> A
                 stacklevel=2,
             )
         _uncached.append(py_func.__name__)
-        return decorate(cache=False)(py_func)
+        with signals.held():
+            return decorate(cache=False)(py_func)
+
+
+def compile_signature(dispatcher: Any, signature: tuple) -> None:
+    """Compile (or load from the cache) ``dispatcher`` for ``signature`` now; a no-op on a plain
+    function (NUMBA_DISABLE_JIT=1).  A stop request during it is acted on at its end: numba's
+    compiler swallows a KeyboardInterrupt raised in its callbacks."""
+    if hasattr(dispatcher, "compile"):
+        with signals.held():
+            dispatcher.compile(signature)
 
 
 _JITABLE: set[Callable] = set()

@@ -79,6 +79,19 @@ def deferred() -> Iterator[list[int]]:
             signal.signal(s, h)
 
 
+@contextmanager
+def held() -> Iterator[None]:
+    """A stop request that arrives in the block is acted on at its end (KeyboardInterrupt).
+
+    For calls into C code that runs Python callbacks and swallows what they raise: numba's
+    compiler and cache loader call back into Python, and a KeyboardInterrupt raised there is
+    printed as "Exception ignored" and lost, so the stop request would be ignored."""
+    with deferred() as arrived:
+        yield
+    if arrived:
+        raise KeyboardInterrupt
+
+
 def stop_exit_code() -> int:
     """128 + the last stop signal received (130 when none was: a KeyboardInterrupt raised in code)."""
     return 128 + int(_received[-1] if _received else signal.SIGINT)

@@ -186,10 +186,9 @@ def compiled_tick() -> Callable:
         jit.register_jitable((_tick,))
         digest = jit.code_digest((_tick,)) ^ native_ctrl.SOURCE_DIGEST ^ PLUGIN_DIGEST
         compiled = _make(digest, numba)
-        if hasattr(compiled, "compile"):  # not with NUMBA_DISABLE_JIT=1 (then a plain function)
-            vec, mat, ivec = numba.types.float64[::1], numba.types.float64[:, ::1], numba.types.int64[::1]
-            i64 = numba.types.int64
-            compiled.compile((i64, i64, vec, vec, vec, vec, ivec, vec, mat, mat))
+        vec, mat, ivec = numba.types.float64[::1], numba.types.float64[:, ::1], numba.types.int64[::1]
+        i64 = numba.types.int64
+        jit.compile_signature(compiled, (i64, i64, vec, vec, vec, vec, ivec, vec, mat, mat))
         _compiled = compiled
     return _compiled
 

@@ -152,6 +152,22 @@ def test_deferred_records_a_stop_request_instead_of_raising():
             time.sleep(1.0)
 
 
+def test_held_finishes_the_block_then_acts_on_the_stop_request():
+    """signals.held (around numba's compiler, which swallows a KeyboardInterrupt raised in its
+    callbacks): a stop request inside the block lets the block finish, then raises."""
+    done = []
+    with signals.handled():
+        with pytest.raises(KeyboardInterrupt):
+            with signals.held():
+                os.kill(os.getpid(), signal.SIGTERM)
+                time.sleep(0.05)  # the handler runs between bytecodes
+                done.append(True)
+        assert done == [True] and signals.stop_exit_code() == 143
+        with signals.held():  # no request: no exception
+            done.append(True)
+    assert done == [True, True]
+
+
 # --------------------------------------------------------------------------- full disk
 
 

@@ -19,7 +19,7 @@ import numba
 
 from exo_mj import params
 from exo_mj.control import force_loop, fused, motion_loops, nominal, projection, reference_filter
-from exo_mj.jit import code_digest, compile_cached, register_jitable
+from exo_mj.jit import code_digest, compile_cached, compile_signature, register_jitable
 
 #: Compiled code calls these through their plain Python names, as the Python path does.
 LAWS = (
@@ -81,8 +81,7 @@ def compiled_law(arc: bool):
     CascadeController passes or loaded from numba's cache, once per process."""
     law, sig = (cascade_arc, ARC_SIGNATURE) if arc else (cascade_pid, PID_SIGNATURE)
     if sig not in _READY:
-        if hasattr(law, "compile"):  # not with NUMBA_DISABLE_JIT=1 (then a plain function)
-            law.compile(sig)
+        compile_signature(law, sig)  # not with NUMBA_DISABLE_JIT=1 (then a plain function)
         _READY.add(sig)
     return law
 
