@@ -7,8 +7,6 @@ from "ran the 30 s job to its end".
 
 from __future__ import annotations
 
-import os
-import signal
 import time
 
 import pytest
@@ -55,15 +53,18 @@ def test_results_and_errors_reach_the_callbacks():
 
 
 def test_ctrl_c_stops_running_jobs_collects_their_results_and_reraises():
-    """Ctrl-C in the parent (here: sent to itself after the first result, as a terminal would
-    send it): the running job returns its partial result, which reaches on_result; queued jobs
-    never run; KeyboardInterrupt is raised again, within seconds rather than LONG_S."""
+    """Ctrl-C in the parent after the first result (the KeyboardInterrupt that Python's SIGINT
+    handler raises, raised here in the callback itself so that the test does not depend on
+    which thread the OS hands a self-sent signal to; the signal path end to end is tested with
+    real processes in test_reliability.py and test_sweep.py): the running job returns its
+    partial result, which reaches on_result; queued jobs never run; KeyboardInterrupt is
+    raised again, within seconds rather than LONG_S."""
     got: dict[int, tuple[str, int]] = {}
 
     def on_result(key: int, value: tuple[str, int]) -> None:
         got[key] = value
         if key == 0:
-            os.kill(os.getpid(), signal.SIGINT)
+            raise KeyboardInterrupt
 
     jobs = [(0, (0, 0.3))] + [(k, (k, LONG_S)) for k in range(1, 6)]
     t0 = time.monotonic()
