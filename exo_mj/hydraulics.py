@@ -551,6 +551,14 @@ class HydraulicPlugin:
                 "and applied no hydraulics there; bind a plugin to every MjData you step and compile models "
                 "with exo_mj.model (or outside the plugin's 'with' block)"
             )
+        # The pressure step is taken with the step the plugin was made for and MuJoCo adds
+        # dt·act_dot with its own: an edit of opt.timestep while bound makes every later step wrong.
+        if exc_type is None and float(self.model.opt.timestep) != self.dt_s:
+            raise RuntimeError(
+                f"the model's timestep changed from {self.dt_s:g} s to {float(self.model.opt.timestep):g} s while "
+                "its hydraulic plugin was bound, so the pressures were integrated with the wrong step; set "
+                "opt.timestep before making the plugin"
+            )
 
 
 def _dispatch_act_dyn(m, d, act_id: int) -> float:

@@ -18,7 +18,7 @@ from exo_mj import hydraulics as hy
 from exo_mj import jit
 from exo_mj.control import make_controller
 from exo_mj.experiments import human_motion
-from exo_mj.model import load_model
+from exo_mj.model import load_model, make_plugin
 from exo_mj.plant import Plant, PlantTruth
 from exo_mj.sim import initial_state, simulate
 
@@ -158,3 +158,21 @@ def test_native_slot_table_full_is_refused_cleanly(models, monkeypatch):
                 pass
         assert hy.HydraulicPlugin.bound_count() == 2
     assert hy.HydraulicPlugin.bound_count() == 0 and mujoco.get_mjcb_act_dyn() is None
+
+
+@pytest.mark.parametrize("fast", PATHS)
+def test_timestep_edited_while_bound_is_refused(models, fast):
+    """The plugin integrates the pressures with the step it was made for and MuJoCo adds dt·act_dot
+    with the model's: editing opt.timestep inside the 'with' would scale every pressure increment by
+    the ratio of the two steps, so leaving the block says so instead of returning wrong pressures."""
+    km = load_model()
+    d = mujoco.MjData(km.model)
+    _start(km, d, 0.3, 0.1)
+    dt = km.model.opt.timestep
+    with pytest.raises(RuntimeError, match="timestep changed"):
+        with make_plugin(km.model, d, km.hyd, km.plugin_ids, fast=fast):
+            mujoco.mj_step(km.model, d, nstep=4)
+            km.model.opt.timestep = dt / 2
+            mujoco.mj_step(km.model, d, nstep=4)
+    km.model.opt.timestep = dt
+    assert hy.HydraulicPlugin.bound_count() == 0  # the plugin is unbound all the same
