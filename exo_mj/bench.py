@@ -284,6 +284,7 @@ def run_bench(
     sweep_repeats: int = 7,
     precision: bool = False,
     precision_duration_s: float | None = None,
+    precision_seeds: int = 1,
 ) -> dict[str, Any]:
     """Measure the plant and the loop (see the module docstring).
 
@@ -291,7 +292,8 @@ def run_bench(
     and the Monte Carlo estimate built on its speed-up;
     each sweep run simulates ``sweep_duration_s`` (Set3 FARC+C3, a different human seed each).
     ``precision=True`` adds the work-precision diagram (:func:`work_precision_fields`), its
-    Table 1 rows ``precision_duration_s`` long (None: the rows' own 40 s).
+    Table 1 rows ``precision_duration_s`` long (None: the rows' own 40 s), run with the human
+    seeds 0 … ``precision_seeds`` − 1.
     """
     from .control import make_controller
 
@@ -402,7 +404,7 @@ def run_bench(
         out |= _sweep(sweep_runs, sweep_duration_s, sweep_repeats)
         out |= monte_carlo_estimate(out["sweep_speedup_2_workers"], model_path)
     if precision:
-        out |= work_precision_fields(model_path, precision_duration_s)
+        out |= work_precision_fields(model_path, precision_duration_s, seeds=tuple(range(precision_seeds)))
     return out
 
 
@@ -411,6 +413,7 @@ def work_precision_fields(
     table1_duration_s: float | None = None,
     progress: Callable[[str], None] | None = None,
     steps_s: Sequence[float] | None = None,
+    seeds: Sequence[int] = (0,),
 ) -> dict[str, Any]:
     """The work-precision diagram as bench fields: ``work_precision``, a list (finest step
     first) of {dt_s, max_dp_frac_ps, max_dq_rad, table1_max_rel_change, us_per_sim_s, ...};
@@ -418,7 +421,8 @@ def work_precision_fields(
     :func:`exo_mj.precision.select_step`; ``work_precision_table1_floor``, the Table 1 change
     that a 1 nrad change of the start angle causes at the finest step
     (:func:`exo_mj.precision.table1_floor`), below which a step's change means nothing.
-    ``steps_s``: None = :data:`exo_mj.precision.STEPS_S`."""
+    ``steps_s``: None = :data:`exo_mj.precision.STEPS_S`; ``seeds``: the human seeds of the
+    Table 1 rows (:func:`exo_mj.precision.work_precision`; the floor uses the first)."""
     from . import precision
 
     res = precision.work_precision(
@@ -426,14 +430,18 @@ def work_precision_fields(
         table1_duration_s=table1_duration_s,
         model_path=model_path,
         progress=progress,
+        seeds=seeds,
     )
     finest = res[0]
-    floor = precision.table1_floor(finest.dt_s, table1_duration_s, reference=finest.table1_nrms, model_path=model_path)
+    floor = precision.table1_floor(
+        finest.dt_s, table1_duration_s, seed=finest.table1_seeds[0], reference=finest.table1_nrms, model_path=model_path
+    )
     return {
         "work_precision": [r.to_dict() for r in res],
         "work_precision_selected_dt_s": precision.select_step(res),
         "work_precision_table1_floor": floor,
         "work_precision_table1_duration_s": 40.0 if table1_duration_s is None else float(table1_duration_s),
+        "work_precision_table1_seeds": list(finest.table1_seeds),
     }
 
 

@@ -330,7 +330,25 @@ def _add_bench_precision(bn) -> None:
         default=None,
         help="simulated time per Table 1 row of --precision [s] (default: 40)",
     )
+    bn.add_argument(
+        "--precision-seeds",
+        type=_precision_seeds,
+        default=1,
+        help="run the Table 1 rows of --precision with human seeds 0..N-1 and judge each step by the largest "
+        "change over rows and seeds (default: 1)",
+    )
     bn.add_argument("--precision-figure", type=Path, default=None, help="write the work-precision diagram (PNG) here")
+
+
+def _precision_seeds(text: str) -> int:
+    """N for `bench --precision-seeds`: a whole number in [1, 100]."""
+    try:
+        n = int(text)
+    except ValueError:
+        n = 0
+    if not 1 <= n <= 100:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of seeds in [1, 100]")
+    return n
 
 
 def _bench_precision(args, out: dict) -> None:
@@ -342,8 +360,8 @@ def _bench_precision(args, out: dict) -> None:
     dt = out["work_precision_selected_dt_s"]
     print(
         f"largest step with |dP| < {MAX_DP_FRAC_PS:.0%} Ps and Table 1 rows within {MAX_TABLE1_REL_CHANGE:.1%} "
-        f"of the finest: {dt * 1e3:g} ms; Table 1 sensitivity floor (1 nrad start change): "
-        f"{out['work_precision_table1_floor']:.2%}"
+        f"of the finest (human seeds {', '.join(map(str, out['work_precision_table1_seeds']))}): {dt * 1e3:g} ms; "
+        f"Table 1 sensitivity floor (1 nrad start change): {out['work_precision_table1_floor']:.2%}"
     )
     floor = out["work_precision_table1_floor"]
     if args.precision_figure is not None and not plot(results, args.precision_figure, floor):
@@ -664,6 +682,7 @@ def _main(argv: list[str] | None, started: list[argparse.Namespace]) -> int:
                 seconds=args.seconds,
                 precision=args.precision,
                 precision_duration_s=args.precision_duration,
+                precision_seeds=args.precision_seeds,
             )
             width = max(map(len, out))
             for k, v in out.items():

@@ -81,9 +81,12 @@ class StepResult:
     max_dq_rad: float  #: max |Δq| against Radau [rad]; NaN if the plant diverged
     table1_max_rel_change: float  #: largest |index/index(finest) − 1| over the rows [-]
     us_per_sim_s: float  #: closed-loop wall time per simulated second [µs/s]
-    table1_rel_change: dict[str, float]  #: per row
-    table1_nrms: dict[str, float]  #: per row, the index itself [N·m·s/rad]
+    table1_rel_change: dict[str, float]  #: per row, the largest |change| over the seeds
+    table1_nrms: dict[str, float]  #: per row, the index itself at the first seed [N·m·s/rad]
     status: str  #: "ok", or what failed (a run diverged)
+    table1_seeds: tuple[int, ...] = (0,)  #: human seeds the Table 1 rows were run with
+    #: per row, the signed change averaged over the seeds (a bias of the step, not one path's)
+    table1_mean_rel_change: dict[str, float] | None = None
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -304,12 +307,22 @@ def work_precision(
     cost_repeats: int = 5,
     model_path: str | Path | None = None,
     progress: Callable[[str], None] | None = None,
+    seeds: Sequence[int] | None = None,
 ) -> list[StepResult]:
     """The diagram's points, finest step first (see the module docstring).  The Table 1
-    reference is the finest step of ``steps_s``; ``table1_duration_s`` None = 40 s per row."""
+    reference is the finest step of ``steps_s``; ``table1_duration_s`` None = 40 s per row.
+
+    ``seeds``: run the Table 1 rows with each of these human seeds (None = ``(seed,)``) and
+    compare each seed with itself at the finest step: ``table1_max_rel_change`` is then the
+    largest change over rows *and* seeds, and ``table1_mean_rel_change`` the per-row change
+    averaged over the seeds.  One seed is one path of a loop with quantised, noisy sensors;
+    several show whether a step's change is a bias or that path's luck."""
     steps = sorted(float(s) for s in steps_s)
     if not steps:
         raise ParameterError("work_precision needs at least one step")
+    seed_list = (int(seed),) if seeds is None else tuple(int(x) for x in seeds)
+    if not seed_list or len(set(seed_list)) != len(seed_list) or min(seed_list) < 0:
+        raise ParameterError(f"seeds = {seeds!r} must be distinct whole numbers >= 0, at least one")
     say = progress or (lambda _m: None)
     reference = None
     errors = {}
@@ -318,19 +331,25 @@ def work_precision(
             reference = eq1_reference(model_path)
         errors[dt] = plant_error(dt, reference, model_path)
         say(f"plant error at dt = {dt * 1e3:g} ms: {errors[dt][0]:.3g} Ps, {errors[dt][1]:.3g} rad")
-    indices, statuses = {}, {}
+    indices: dict[float, dict[int, dict[str, float]]] = {dt: {} for dt in steps}
+    statuses: dict[float, str] = {}
     for dt in steps:
-        indices[dt], statuses[dt] = table1_indices(dt, table1_duration_s, seed, model_path=model_path)
+        for sd in seed_list:
+            indices[dt][sd], st = table1_indices(dt, table1_duration_s, sd, model_path=model_path)
+            if dt not in statuses or statuses[dt] == "ok":
+                statuses[dt] = st if len(seed_list) == 1 or st == "ok" else f"seed {sd}: {st}"
         say(f"table 1 at dt = {dt * 1e3:g} ms: {statuses[dt]}")
     cost = closed_loop_cost(steps, cost_seconds, cost_repeats, model_path)
     finest = indices[steps[0]]
     out = []
     for dt in steps:
-        rel = {k: abs(v / finest[k] - 1.0) for k, v in indices[dt].items()}
+        signed = {k: [indices[dt][sd][k] / finest[sd][k] - 1.0 for sd in seed_list] for k in indices[dt][seed_list[0]]}
+        rel = {k: max(abs(c) for c in v) for k, v in signed.items()}
+        mean = {k: sum(v) / len(v) for k, v in signed.items()}
         worst = max(rel.values()) if all(math.isfinite(v) for v in rel.values()) else math.nan
         dp, dq = errors[dt]
         status = statuses[dt] if math.isfinite(dp) else f"valve-sequence run diverged; {statuses[dt]}"
-        out.append(StepResult(dt, dp, dq, worst, cost[dt], rel, indices[dt], status))
+        out.append(StepResult(dt, dp, dq, worst, cost[dt], rel, indices[dt][seed_list[0]], status, seed_list, mean))
     return out
 
 
@@ -348,13 +367,16 @@ def select_step(results: Sequence[StepResult]) -> float:
 def table_lines(results: Sequence[StepResult]) -> list[str]:
     """A Markdown table of the diagram's points."""
     lines = [
-        "| dt [ms] | max \\|ΔP\\|/Ps | max \\|Δq\\| [rad] | Table 1 max rel. change | closed loop [µs/sim s] | status |",
-        "|---:|---:|---:|---:|---:|---|",
+        "| dt [ms] | max \\|ΔP\\|/Ps | max \\|Δq\\| [rad] | Table 1 max rel. change | Table 1 max \\|seed-mean change\\| "
+        "| closed loop [µs/sim s] | status |",
+        "|---:|---:|---:|---:|---:|---:|---|",
     ]
     for r in results:
+        mean = r.table1_mean_rel_change or {}
+        worst_mean = max((abs(v) for v in mean.values()), default=math.nan)
         lines.append(
             f"| {r.dt_s * 1e3:g} | {r.max_dp_frac_ps:.2e} | {r.max_dq_rad:.2e} | {r.table1_max_rel_change:.2e} "
-            f"| {r.us_per_sim_s:.4g} | {r.status} |"
+            f"| {worst_mean:.2e} | {r.us_per_sim_s:.4g} | {r.status} |"
         )
     return lines
 

@@ -71,6 +71,22 @@ def test_work_precision_points_and_selection():
     assert {"dt_s", "max_dp_frac_ps", "max_dq_rad", "table1_max_rel_change", "us_per_sim_s"} <= set(d)
 
 
+def test_work_precision_over_several_seeds_takes_the_worst_seed():
+    """With seeds (0, 1) each seed is compared with itself at the finest step: the reported change
+    of a row is the larger of the two single-seed changes (exactly), the seed mean their average."""
+    steps = (5e-4, 2.5e-4)
+    kw = dict(table1_duration_s=1.0, cost_seconds=0.05, cost_repeats=1)
+    both = P.work_precision(steps, seeds=(0, 1), **kw)[1]
+    one = [P.work_precision(steps, seed=s, **kw)[1] for s in (0, 1)]
+    assert both.table1_seeds == (0, 1) and both.table1_nrms == one[0].table1_nrms
+    for k, v in both.table1_rel_change.items():
+        assert v == max(one[0].table1_rel_change[k], one[1].table1_rel_change[k])
+        assert abs(both.table1_mean_rel_change[k]) <= v + 1e-15
+    assert both.table1_max_rel_change == max(r.table1_max_rel_change for r in one)
+    with pytest.raises(P.ParameterError, match="seeds"):
+        P.work_precision(steps, seeds=(0, 0), **kw)
+
+
 def _point(dt, dp, t1, status="ok"):
     return P.StepResult(dt, dp, 0.0, t1, 1.0, {}, {}, status)
 
