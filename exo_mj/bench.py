@@ -249,8 +249,8 @@ def _timed_sweep(cfg: SweepConfig, ex: LocalExecutor, n_runs: int) -> float:
     with tempfile.TemporaryDirectory(prefix="exo_mj_sweep_bench_") as d:
         t0 = time.perf_counter()
         res = run_sweep(cfg, d, executor=_KeepOpen(ex), log=lambda _line: recorded.append(time.perf_counter()))
-    if len(res.rows) != n_runs or res.failed:
-        raise RuntimeError(f"throughput sweep did not complete: {len(res.rows)}/{n_runs} rows, {res.failed} failed")
+    if res.recorded != n_runs or res.failed:
+        raise RuntimeError(f"throughput sweep did not complete: {res.recorded}/{n_runs} rows, {res.failed} failed")
     return n_runs / (recorded[-1] - t0)
 
 

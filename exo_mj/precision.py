@@ -421,7 +421,7 @@ cfg = parse_sweep({{"sweep": {{"experiment": "set3", "duration_s": d, "save_runs
 with tempfile.TemporaryDirectory() as out:
     res = run_sweep(cfg, out, workers=w, log=None)
 kib = lambda who: resource.getrusage(who).ru_maxrss  # Linux: KiB
-print(json.dumps([len(res.rows), res.failed, kib(resource.RUSAGE_SELF), kib(resource.RUSAGE_CHILDREN)]))
+print(json.dumps([res.recorded, res.failed, kib(resource.RUSAGE_SELF), kib(resource.RUSAGE_CHILDREN)]))
 """
 
 

@@ -12,7 +12,7 @@ import hashlib
 import json
 import math
 import zlib
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from itertools import product
 from pathlib import Path
@@ -33,8 +33,9 @@ from .names import (
     plant_names,
 )
 
-#: Largest sweep run without --allow-large: the run list (about 1 kB per run) and the ids of
-#: results.csv stay in memory, so 100 000 runs take about 100 MB before the first one starts.
+#: Largest sweep run without --allow-large, a guard against a grid far larger than meant:
+#: every run's id is computed (twice: once to find what is done) before the first run starts.
+#: Memory is not the limit: the parent holds a few 8-byte numbers per run (exo_mj.sweep.run).
 MAX_RUNS = 100_000
 
 _SWEEP_KEYS = ("experiment", "duration_s", "mode", "samples", "seed", "nominal", "save_runs", "human_model")
@@ -156,29 +157,25 @@ class SweepConfig:
         return n * self.samples if self.mode == "random" else n
 
     def runs(self, model_sha256: str) -> list[RunSpec]:
-        """Every run, in submission order (duplicates merged).
+        """Every run, in submission order (duplicates merged): :meth:`iter_runs` as a list."""
+        out: dict[str, RunSpec] = {}
+        for spec in self.iter_runs(model_sha256):
+            out.setdefault(spec.run_id, spec)
+        return list(out.values())
+
+    def iter_runs(self, model_sha256: str) -> Iterator[RunSpec]:
+        """Every run, in submission order, built one at a time as the iterator is read; a run
+        that two points of the sweep both give (e.g. a value listed twice) comes twice.
 
         Random mode draws sample i of parameter n from its own generator, seeded by
         (seed, i, crc32(n)): more samples keep the first ones, and adding a parameter leaves
         the other parameters' draws unchanged.
         """
-        names = list(self.grid)
-        points = [dict(zip(names, combo)) for combo in product(*(self.grid[n] for n in names))]
-        if self.mode == "random":
-            samples = [
-                {
-                    n: d.sample(np.random.default_rng([self.seed, i, zlib.crc32(n.encode())]))
-                    for n, d in self.random.items()
-                }
-                for i in range(self.samples)
-            ]
-            points = [{**p, **s} for s in samples for p in points]
         cfg = configure(self.experiment, duration_s=self.duration_s)  # the experiment's defaults
-        out: dict[str, RunSpec] = {}
-        for p in points:
+        for p in self._points():
             run = {**self.fixed, **p}
             human_seed = run.pop("human_seed", 0)
-            spec = RunSpec(
+            yield RunSpec(
                 experiment=self.experiment,
                 duration_s=self.duration_s,
                 high=run.pop("high", cfg.high),
@@ -191,8 +188,22 @@ class SweepConfig:
                 model_sha256=model_sha256,
                 human_model=self.human_model,
             )
-            out.setdefault(spec.run_id, spec)
-        return list(out.values())
+
+    def _points(self) -> Iterator[dict[str, Any]]:
+        """The sweep's points (name → value): the [grid] product, or each random sample
+        combined with every [grid] point (samples outermost)."""
+        names = list(self.grid)
+        if self.mode != "random":
+            for combo in product(*(self.grid[n] for n in names)):
+                yield dict(zip(names, combo))
+            return
+        for i in range(self.samples):
+            sample = {
+                n: d.sample(np.random.default_rng([self.seed, i, zlib.crc32(n.encode())]))
+                for n, d in self.random.items()
+            }
+            for combo in product(*(self.grid[n] for n in names)):
+                yield {**dict(zip(names, combo)), **sample}
 
 
 def load_sweep(path: str | Path) -> SweepConfig:

@@ -3,48 +3,110 @@ run is appended as it arrives, and a summary per controller closes the command."
 
 from __future__ import annotations
 
+import itertools
 import math
-import statistics
 import sys
 import time
-from collections.abc import Callable, Iterable, Mapping
-from dataclasses import dataclass, replace
+from array import array
+from collections.abc import Callable, Iterable, Iterator, Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, overload
+
+import numpy as np
 
 from ..parallel import Executor, check_executor_args, make_executor, run_jobs
 from ..params import ParameterError
 from ..runner import OutputWriteError, check_out_dir, prepare_out_dir
 from .config import MAX_RUNS, RunSpec, SweepConfig
 from .names import controller_label
-from .results import FINISHED, OUTPUT_ERROR, RESULTS_CSV, DirLock, ResultsFile, result_columns
+from .results import (
+    FINISHED,
+    OUTPUT_ERROR,
+    RESULTS_CSV,
+    DirLock,
+    ResultsFile,
+    result_columns,
+    run_id_int,
+    run_id_str,
+    sweep_rows,
+)
 from .worker import run_one
 
 
-@dataclass
+class RunIds(Sequence[str]):
+    """Run ids (16 hex digits) held as 8-byte integers, read back as strings: a list of the
+    strings would take about 75 B a run."""
+
+    def __init__(self, ids: Iterable[str] = ()) -> None:
+        self._ids = array("Q", (run_id_int(r) for r in ids))
+
+    def append(self, rid: str) -> None:
+        self._ids.append(run_id_int(rid))
+
+    def __len__(self) -> int:
+        return len(self._ids)
+
+    @overload
+    def __getitem__(self, i: int) -> str: ...
+    @overload
+    def __getitem__(self, i: slice) -> list[str]: ...
+    def __getitem__(self, i: int | slice) -> str | list[str]:
+        if isinstance(i, slice):
+            return [run_id_str(n) for n in self._ids[i]]
+        return run_id_str(self._ids[i])
+
+    def __iter__(self) -> Iterator[str]:
+        return (run_id_str(n) for n in self._ids)
+
+    def __eq__(self, other: object) -> bool:
+        if isinstance(other, RunIds):
+            return self._ids == other._ids
+        if isinstance(other, Sequence) and not isinstance(other, str):
+            return list(self) == list(other)
+        return NotImplemented
+
+    __hash__ = None  # type: ignore[assignment]  # mutable, like a list
+
+    def __repr__(self) -> str:
+        return f"RunIds({list(self)!r})"
+
+
+@dataclass(frozen=True)
 class SweepResult:
-    """What a sweep did; ``rows`` are this sweep's rows of results.csv (as strings)."""
+    """What a sweep did.  It holds no row: :meth:`iter_rows` and :attr:`rows` read this
+    sweep's rows back from results.csv (as strings, in the sweep's run order)."""
 
     out_dir: Path
     total: int  #: runs in the sweep
     skipped: int  #: already in results.csv before this call
-    ran: list[str]  #: run ids finished (recorded) by this call
+    ran: RunIds  #: run ids finished (recorded) by this call
     lost: int  #: runs not recorded because their worker died (redo with the same command)
-    rows: list[dict[str, str]]
+    recorded: int  #: runs of this sweep in results.csv (completed or failed), counted at the end
+    failed: int  #: of them, how many failed
+    groups: tuple[dict[str, Any], ...]  #: :func:`summarize` of this sweep's rows
     wall_time_s: float
-
-    @property
-    def failed(self) -> int:
-        return sum(r["status"] == "failed" for r in self.rows)
+    run_ids: np.ndarray = field(repr=False, compare=False)  #: the sweep's run ids (uint64), in run order
 
     @property
     def complete(self) -> bool:
-        return len(self.rows) == self.total
+        return self.recorded == self.total
 
     @property
     def exit_code(self) -> int:
         """0: every run recorded and completed; 1: a run failed or is missing."""
         return 0 if self.complete and self.failed == 0 else 1
+
+    def iter_rows(self) -> Iterator[dict[str, str]]:
+        """This sweep's rows of results.csv, one at a time, as the file is now (the last row of
+        a run recorded twice; see :func:`exo_mj.sweep.results.sweep_rows`)."""
+        return sweep_rows(self.out_dir / RESULTS_CSV, self.run_ids)
+
+    @property
+    def rows(self) -> list[dict[str, str]]:
+        """:meth:`iter_rows` as a list, read from results.csv on each access (about 7 KiB a row
+        in memory: iterate :meth:`iter_rows` for a large sweep)."""
+        return list(self.iter_rows())
 
     def summary(self) -> str:
         return render_summary(self)
@@ -64,6 +126,22 @@ def _label(spec: RunSpec, varied: Iterable[str]) -> str:
     return " ".join([controller_label(spec.high, spec.low), *shown])
 
 
+def _specs(
+    cfg: SweepConfig, model_sha256: str, nominal: tuple[dict[str, float], dict[str, str]] | None
+) -> Callable[[], Iterator[RunSpec]]:
+    """A fresh iterator over the sweep's runs (duplicates included) each time it is called:
+    the runs are built as they are read, never held."""
+    if nominal is None:
+        return lambda: cfg.iter_runs(model_sha256)
+    beliefs, source = nominal
+
+    def with_nominal() -> Iterator[RunSpec]:
+        for r in cfg.iter_runs(model_sha256):
+            yield replace(r, beliefs=dict(beliefs), nominal_sha256=source["sha256"], nominal_path=source["path"])
+
+    return with_nominal
+
+
 def run_sweep(
     cfg: SweepConfig,
     out_dir: str | Path,
@@ -79,6 +157,11 @@ def run_sweep(
 ) -> SweepResult:
     """Run every run of ``cfg`` not yet in ``DIR/results.csv``; append each as it finishes.
 
+    Memory does not grow with the number of runs but by a few 8-byte numbers per run: the
+    runs are generated from ``cfg`` twice (once for their ids, which find duplicates and what
+    results.csv already holds, once to submit them, at most a few at a time), a finished row
+    goes to results.csv and nowhere else, and the summary is one pass over the file at the end.
+
     Args:
         cfg: the sweep (:func:`exo_mj.sweep.load_sweep`).
         out_dir: DIR; ``results.csv`` (and ``runs/`` with save_runs) go there.
@@ -92,8 +175,8 @@ def run_sweep(
         nominal: an identified θ̂(0) for every run's controller, as
             :func:`exo_mj.identify.load_nominal` returns it; its sha256 enters each run id and
             the ``nominal_source`` column ("paper" without one).
-        allow_large: run a sweep of more than MAX_RUNS runs (refused otherwise, before anything
-            is built: its run list alone would take about 1 kB per run).
+        allow_large: run a sweep of more than MAX_RUNS runs (refused otherwise, before any
+            run is built: a guard against a grid far larger than meant).
 
     Raises:
         KeyboardInterrupt: after Ctrl-C, once every finished run is recorded (exo_mj.parallel's policy).
@@ -108,45 +191,58 @@ def run_sweep(
     if cfg.size() > MAX_RUNS and not allow_large:
         raise ParameterError(
             f"{cfg.source}: the sweep has {cfg.size():,} runs, more than {MAX_RUNS:,}; "
-            "pass --allow-large to run it anyway (about 1 kB of memory per run before the first starts)"
+            "pass --allow-large to run it anyway (every run's id is computed before the first starts)"
         )
     check_out_dir(out_dir)
     km = load_model(model_path)  # fails early on a bad model; its hash enters the run ids
     out = prepare_out_dir(out_dir)  # only now: refused input leaves no directory behind
-    runs = cfg.runs(km.sha256)
-    if nominal is not None:
-        beliefs, source = nominal
-        runs = [
-            replace(r, beliefs=dict(beliefs), nominal_sha256=source["sha256"], nominal_path=source["path"])
-            for r in runs
-        ]
-    ids = {r.run_id for r in runs}
+    specs = _specs(cfg, km.sha256, nominal)
+    ids = np.fromiter((run_id_int(r.run_id) for r in specs()), dtype=np.uint64)
+    first = np.sort(np.unique(ids, return_index=True)[1])  # where each run first comes
+    run_ids = ids[first]  # the sweep's runs in order, duplicates merged
+    is_first = np.zeros(len(ids), dtype=bool)
+    is_first[first] = True
+    del first
+    total = len(run_ids)
     t0 = time.perf_counter()
     with DirLock(out):
         results = ResultsFile(out / RESULTS_CSV, result_columns(cfg.extra_names()))
-        done = {r["run_id"] for r in results.rows if r["status"] in FINISHED}
-        todo = [r for r in runs if r.run_id not in done]
+        done = np.isin(ids, results.finished)
+        del ids
+        skipped = int(np.count_nonzero(done & is_first))
+        todo_mask = is_first & ~done
+        del done, is_first
+        n_todo = int(np.count_nonzero(todo_mask))
         if max_runs is not None:
-            todo = todo[: max(0, max_runs)]
-        skipped = len(ids & done)
-        ran: list[str] = []
+            n_todo = min(n_todo, max(0, max_runs))
+        ran = RunIds()
         lost = 0
         try:
-            if todo:
+            if n_todo:
                 ex = executor if executor is not None else make_executor(workers, scheduler)
                 log(
-                    f"sweep: {len(runs)} runs, {skipped} already in {out / RESULTS_CSV}, "
-                    f"{len(todo)} to run on {ex.describe()}"
+                    f"sweep: {total} runs, {skipped} already in {out / RESULTS_CSV}, {n_todo} to run on {ex.describe()}"
                 )
                 model = None if model_path is None else str(model_path)
-                lost = _execute(ex, todo, results, cfg, out, model, ran, skipped, len(runs), log)
-            elif skipped == len(runs):
-                log(f"sweep: all {len(runs)} runs already in {out / RESULTS_CSV}")
+                todo = itertools.islice(itertools.compress(specs(), todo_mask), n_todo)
+                lost = _execute(ex, todo, n_todo, results, cfg, out, model, ran, skipped, total, log)
+            elif skipped == total:
+                log(f"sweep: all {total} runs already in {out / RESULTS_CSV}")
         finally:
             results.close()
-    latest = {r["run_id"]: r for r in results.rows if r["run_id"] in ids and r["status"] in FINISHED}
-    rows = [latest[r.run_id] for r in runs if r.run_id in latest]
-    res = SweepResult(out, len(runs), skipped, ran, lost, rows, time.perf_counter() - t0)
+        groups = tuple(summarize(sweep_rows(out / RESULTS_CSV, run_ids)))
+    res = SweepResult(
+        out_dir=out,
+        total=total,
+        skipped=skipped,
+        ran=ran,
+        lost=lost,
+        recorded=sum(g["completed"] + g["failed"] for g in groups),
+        failed=sum(g["failed"] for g in groups),
+        groups=groups,
+        wall_time_s=time.perf_counter() - t0,
+        run_ids=run_ids,
+    )
     if lost:
         log(f"sweep: {lost} runs were not recorded (a worker process died); run the same command again to resume")
     return res
@@ -154,20 +250,20 @@ def run_sweep(
 
 def _execute(
     ex: Executor,
-    todo: list[RunSpec],
+    todo: Iterable[RunSpec],
+    n_todo: int,
     results: ResultsFile,
     cfg: SweepConfig,
     out: Path,
     model_path: str | None,
-    ran: list[str],
+    ran: RunIds,
     skipped: int,
     total: int,
     log: Callable[[str], None],
 ) -> int:
-    """Run ``todo`` on ``ex`` (closed at the end), recording each finished run; returns the
-    number lost to dead workers."""
+    """Run the ``n_todo`` runs of ``todo`` (read lazily) on ``ex`` (closed at the end),
+    recording each finished run; returns the number lost to dead workers."""
     save_dir = str(out / "runs") if cfg.save_runs else None
-    by_id = {r.run_id: r for r in todo}
     t0 = time.perf_counter()
     lost = 0
 
@@ -176,7 +272,7 @@ def _execute(
         ran.append(spec.run_id)
         n = skipped + len(ran)
         el = time.perf_counter() - t0
-        eta = el / len(ran) * (len(todo) - len(ran))
+        eta = el / len(ran) * (n_todo - len(ran))
         nrms = row.get("f_hm_nrms")
         metric = f" f_hm_nrms={nrms:.4g}" if isinstance(nrms, float) and row["status"] == "completed" else ""
         err = f": {row['error'][:120]}" if row["status"] != "completed" else ""
@@ -185,23 +281,24 @@ def _execute(
             f"({row['wall_time_s']:.2f} s; elapsed {el:.1f} s, eta {eta:.1f} s)"
         )
 
-    def on_result(rid: str, row: dict) -> None:
+    def on_result(spec: RunSpec, row: dict) -> None:
         if row["status"] == OUTPUT_ERROR:  # a full disk is not the run's fault: stop, redo on resume
-            raise OutputWriteError(f"sweep stopped: run {rid} could not save its files: {row['error']}")
+            raise OutputWriteError(f"sweep stopped: run {spec.run_id} could not save its files: {row['error']}")
         if row["status"] not in FINISHED:  # "interrupted": Ctrl-C reached the workers
             raise KeyboardInterrupt
-        record(by_id[rid], row)
+        record(spec, row)
 
-    def on_error(rid: str, exc: BaseException) -> None:
+    def on_error(spec: RunSpec, exc: BaseException) -> None:
         nonlocal lost
+        rid = spec.run_id
         if ex.run_fault(exc):
             error = " ".join(f"{type(exc).__name__}: {exc}".split())
-            record(by_id[rid], {"run_id": rid, "status": "failed", "wall_time_s": math.nan, "error": error})
+            record(spec, {"run_id": rid, "status": "failed", "wall_time_s": math.nan, "error": error})
         else:
             lost += 1
-            log(f"[lost] {rid} {_label(by_id[rid], cfg.varied)}: {type(exc).__name__}: {exc}")
+            log(f"[lost] {rid} {_label(spec, cfg.varied)}: {type(exc).__name__}: {exc}")
 
-    jobs = ((r.run_id, (r, model_path, save_dir)) for r in todo)
+    jobs = ((r, (r, model_path, save_dir)) for r in todo)  # the key is the run itself: no table of runs
     try:
         run_jobs(ex, run_one, jobs, on_result, on_error)
     except KeyboardInterrupt:
@@ -228,38 +325,59 @@ def _num(s: str) -> float:
 
 
 def summarize(rows: Iterable[Mapping[str, str]]) -> list[dict[str, Any]]:
-    """Per controller: counts and min/median/max of the metric (f_hm_nrms; set1: track_err_rms_rad)."""
-    groups: dict[str, list[Mapping[str, str]]] = {}
+    """Per controller: counts and min/median/max of the metric (f_hm_nrms; set1: track_err_rms_rad).
+
+    One pass over ``rows`` (an iterator is read once, never held): per controller its counts
+    and the finite metric values of its completed runs (8 B each, for the median).  The
+    controllers come in the order of their first row; each one's metric follows that row's
+    experiment.
+    """
+    groups: dict[str, dict[str, Any]] = {}
     for r in rows:
-        groups.setdefault(controller_label(r.get("high"), r["low"]), []).append(r)
+        ctrl = controller_label(r.get("high"), r["low"])
+        g = groups.get(ctrl)
+        if g is None:
+            metric = "track_err_rms_rad" if r.get("experiment") == "set1" else "f_hm_nrms"
+            g = groups[ctrl] = {"metric": metric, "completed": 0, "failed": 0, "values": array("d")}
+        if r["status"] == "completed":
+            g["completed"] += 1
+            if math.isfinite(v := _num(r.get(g["metric"]))):
+                g["values"].append(v)
+        elif r["status"] == "failed":
+            g["failed"] += 1
     out = []
-    for ctrl, rs in groups.items():
-        metric = "track_err_rms_rad" if rs[0].get("experiment") == "set1" else "f_hm_nrms"
-        vals = sorted(v for r in rs if r["status"] == "completed" and math.isfinite(v := _num(r.get(metric))))
+    for ctrl, g in groups.items():
+        vals = np.sort(np.frombuffer(g["values"], dtype=np.float64), kind="stable")
+        n = len(vals)
         out.append(
             {
                 "controller": ctrl,
-                "metric": metric,
-                "completed": sum(r["status"] == "completed" for r in rs),
-                "failed": sum(r["status"] == "failed" for r in rs),
-                "min": vals[0] if vals else math.nan,
-                "median": statistics.median(vals) if vals else math.nan,
-                "max": vals[-1] if vals else math.nan,
+                "metric": g["metric"],
+                "completed": g["completed"],
+                "failed": g["failed"],
+                "min": float(vals[0]) if n else math.nan,
+                "median": _median(vals) if n else math.nan,
+                "max": float(vals[-1]) if n else math.nan,
             }
         )
     return out
 
 
+def _median(s: np.ndarray) -> float:
+    """The median of sorted values, as statistics.median computes it (the mean of the middle two)."""
+    i = len(s) // 2
+    return float(s[i]) if len(s) % 2 else (float(s[i - 1]) + float(s[i])) / 2
+
+
 def render_summary(res: SweepResult) -> str:
     lines = [
-        f"{len(res.rows)}/{res.total} runs in {res.out_dir / RESULTS_CSV} ({len(res.ran)} run now, "
+        f"{res.recorded}/{res.total} runs in {res.out_dir / RESULTS_CSV} ({len(res.ran)} run now, "
         f"{res.skipped} from before, {res.failed} failed, {res.wall_time_s:.1f} s)"
     ]
-    groups = summarize(res.rows)
-    if groups:
+    if res.groups:
         head = ("controller", "metric", "ok", "failed", "min", "median", "max")
         lines.append("{:<12} {:<18} {:>4} {:>6} {:>10} {:>10} {:>10}".format(*head))
-        for g in groups:
+        for g in res.groups:
             lines.append(
                 f"{g['controller']:<12} {g['metric']:<18} {g['completed']:>4} {g['failed']:>6} "
                 f"{g['min']:>10.4g} {g['median']:>10.4g} {g['max']:>10.4g}"
@@ -267,5 +385,5 @@ def render_summary(res: SweepResult) -> str:
     if res.failed:
         lines.append("failed runs: see the status and error columns of results.csv")
     if not res.complete:
-        lines.append(f"{res.total - len(res.rows)} runs missing: run the same command again to resume")
+        lines.append(f"{res.total - res.recorded} runs missing: run the same command again to resume")
     return "\n".join(lines)
