@@ -410,6 +410,9 @@ class DaskExecutor:
 
     def submit(self, fn: Callable, /, *args: Any) -> Any:
         fut = self.client.submit(fn, *args, pure=False)
+        # Only unfinished futures, for close(cancel=True): a held future keeps its result alive
+        # on the cluster, so keeping every one would grow with the number of jobs.
+        self._futures = [f for f in self._futures if not f.done()]
         self._futures.append(fut)
         return fut
 
