@@ -208,6 +208,149 @@ def test_huge_grid_and_huge_samples_are_refused_before_building(tmp_path):
     assert time.perf_counter() - t0 < 5.0 and not (tmp_path / "a").exists()
 
 
+def _instant_run(spec, model_path=None, save_dir=None):
+    """A stand-in for sweep.worker.run_one: the row of a run, at once, its metric values a
+    function of the seed (so that rows differ) and every metric column filled, as a real row."""
+    x = 1.0 + spec.human_seed / 7.0
+    row = {"run_id": spec.run_id, "status": "completed", "error": "", "wall_time_s": 0.01 * x}
+    row.update({col: x * (i + 1) / 3.0 for i, col in enumerate(results_mod.METRIC_COLUMNS.values())})
+    return row
+
+
+def _instant_sweep(monkeypatch, out: Path, n: int, **kw):
+    monkeypatch.setattr("exo_mj.sweep.run.run_one", _instant_run)
+    monkeypatch.setattr(results_mod.os, "fsync", lambda fd: None)  # thousands of rows: no disk flush
+    return run_sweep(_cfg(n), out, executor=InlineExecutor(), log=None, **kw)
+
+
+def test_sweep_parent_holds_no_row_per_run(tmp_path, monkeypatch):
+    """The parent's memory (traced Python allocations, at the peak and with the result in
+    hand) grows by well under 200 B per run between a 300- and a 3 000-run sweep; holding each
+    results.csv row as a dict of strings cost about 2.8 kB per run at the peak."""
+    import tracemalloc
+
+    def traced(n: int) -> tuple[int, int]:
+        tracemalloc.start()
+        try:
+            res = _instant_sweep(monkeypatch, tmp_path / f"sw{n}", n)
+            assert res.recorded == n and res.exit_code == 0
+            current, peak = tracemalloc.get_traced_memory()
+        finally:
+            tracemalloc.stop()
+        return current, peak
+
+    traced(30)  # first-call caches (imports, the model, json) out of the comparison
+    small, big = traced(300), traced(3000)
+    per_run_peak = (big[1] - small[1]) / 2700
+    per_run_held = (big[0] - small[0]) / 2700
+    assert per_run_peak < 200, per_run_peak
+    assert per_run_held < 40, per_run_held  # the run ids and ran: 8 B a run each
+
+
+def test_rows_read_back_in_run_order_last_row_of_an_id(tmp_path, monkeypatch):
+    """SweepResult.rows reads this sweep's rows back from results.csv: in the sweep's run
+    order (not the file's), the last finished row of an id recorded twice, no other sweep's
+    rows; the counts and the summary agree with the file."""
+    out = tmp_path / "sw"
+    _instant_sweep(monkeypatch, out, 2)  # seeds 0, 1
+    lines = (out / RESULTS_CSV).read_bytes().splitlines(keepends=True)
+    again = lines[1].replace(b",completed,", b",failed,")  # seed 0 again, now failed: the last row wins
+    foreign = b"0123456789abcdef" + lines[2][16:]  # an id of no run of this sweep
+    (out / RESULTS_CSV).write_bytes(b"".join([lines[0], lines[2], lines[1], again, foreign]))
+    res = _instant_sweep(monkeypatch, out, 4)
+    assert res.ran == [r.run_id for r in _cfg(4).runs(res_sha(res))[2:]] and res.skipped == 2
+    rows = res.rows
+    assert [int(r["human_seed"]) for r in rows] == [0, 1, 2, 3]
+    assert rows[0]["status"] == "failed" and rows[1]["status"] == "completed"
+    assert res.recorded == 4 and res.failed == 1 and res.exit_code == 1
+    assert list(res.iter_rows()) == rows and "4/4 runs" in res.summary()
+    (group,) = res.groups
+    assert (group["completed"], group["failed"]) == (3, 1)
+
+
+def res_sha(res) -> str:
+    """The model sha256 the sweep's ids hash (read back from its rows)."""
+    return next(res.iter_rows())["model_sha256"]
+
+
+def test_summary_of_an_iterator_equals_the_sorted_list_reference():
+    """summarize reads its rows once (an iterator) and gives what sorting each controller's
+    values and statistics.median give, exactly; failed runs and non-finite values left out."""
+    import math
+    import random
+    import statistics
+
+    from exo_mj.sweep import summarize
+
+    rnd = random.Random(5)
+    rows = [
+        {"high": "farc", "low": rnd.choice(["c1", "c3"]), "experiment": "set3",
+         "status": rnd.choice(["completed", "completed", "failed"]),
+         "f_hm_nrms": rnd.choice([repr(rnd.uniform(0.5, 2.0)), "nan", ""])}
+        for _ in range(501)
+    ]  # fmt: skip
+    got = summarize(iter(rows))
+    assert [g["controller"] for g in got] == list(dict.fromkeys(f"farc+{r['low']}" for r in rows))
+    for g in got:
+        rs = [r for r in rows if f"farc+{r['low']}" == g["controller"]]
+        vals = sorted(
+            float(r["f_hm_nrms"])
+            for r in rs
+            if r["status"] == "completed" and r["f_hm_nrms"] and math.isfinite(float(r["f_hm_nrms"]))
+        )
+        assert (g["min"], g["median"], g["max"]) == (vals[0], statistics.median(vals), vals[-1])
+        assert g["completed"] == sum(r["status"] == "completed" for r in rs)
+        assert g["failed"] == sum(r["status"] == "failed" for r in rs)
+
+
+def test_reopening_with_new_columns_streams_the_old_rows_under_them(tmp_path):
+    """A results.csv opened for a sweep with more columns is rewritten with them appended:
+    every whole row keeps its cells (the new ones empty), a garbled row in the middle is
+    dropped and its run no longer counts as done; the ids of finished rows are what remains."""
+    path = tmp_path / RESULTS_CSV
+    cols = results_mod.result_columns([])
+    f = results_mod.ResultsFile(path, cols)
+    ids = [f"{i:016x}" for i in range(3)]
+    for rid, status in zip(ids, ["completed", "failed", "completed"]):
+        f.append({"run_id": rid, "status": status, "experiment": "set3", "duration_s": 0.5, "wall_time_s": 0.1})
+    f.close()
+    lines = path.read_bytes().splitlines(keepends=True)
+    path.write_bytes(b"".join([lines[0], lines[1], b"0000000000000001,compl,set3\n", lines[3]]))
+    f = results_mod.ResultsFile(path, [*cols, "payload_kg"])
+    f.close()
+    back = _rows(tmp_path)
+    assert list(back[0]) == [*cols, "payload_kg"] and [r["run_id"] for r in back] == [ids[0], ids[2]]
+    assert all(r["payload_kg"] == "" and r["duration_s"] == "0.5" for r in back)
+    assert [results_mod.run_id_str(x) for x in f.finished] == [ids[0], ids[2]]
+    assert path.read_bytes().splitlines()[1] == lines[1].rstrip(b"\n") + b","
+
+
+def test_runs_are_generated_lazily():
+    """A grid of a million points yields its first run at once (nothing is built ahead), and
+    the list of runs merges what the iterator gives twice."""
+    big = parse_sweep({"sweep": {"experiment": "set3", "duration_s": 0.3},
+                       "grid": {"human_seed": list(range(1000)), "noise_seed": list(range(1000))}})  # fmt: skip
+    t0 = time.perf_counter()
+    first = next(big.iter_runs("x"))
+    assert time.perf_counter() - t0 < 0.5 and (first.human_seed, first.noise_seed) == (0, 0)
+    dup = parse_sweep({"sweep": {"experiment": "set3", "duration_s": 0.3}, "grid": {"human_seed": [3, 1, 3]}})
+    assert [r.human_seed for r in dup.iter_runs("x")] == [3, 1, 3]
+    assert [r.human_seed for r in dup.runs("x")] == [3, 1]
+
+
+def test_dask_executor_holds_only_unfinished_futures():
+    """Each future a Dask client holds keeps its result on the cluster: after a batch of 40
+    jobs the executor holds no more than the batch in flight, not all 40."""
+    distributed = pytest.importorskip("distributed")
+    with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None) as c:
+        with distributed.Client(c) as client:
+            ex = parallel.DaskExecutor(client)
+            got: list[int] = []
+            parallel.run_jobs(ex, abs, ((i, (-i,)) for i in range(40)), lambda k, v: got.append(v), max_pending=4)
+            assert sorted(got) == list(range(40)) and len(ex._futures) <= 4
+            ex.close()
+
+
 # --------------------------------------------------------------------------- orphans
 
 

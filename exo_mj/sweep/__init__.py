@@ -6,10 +6,11 @@ gains).  A run's id is a hash of its parameters, so the same command run again f
 is already in ``results.csv`` and runs only the rest.
 
 Data flow: TOML → :class:`SweepConfig` (:mod:`.config`; names and types in :mod:`.names`)
-→ a :class:`RunSpec` per run → an executor of :mod:`exo_mj.parallel` (``LocalExecutor``,
-or ``DaskExecutor`` passed as ``run_sweep(..., executor=...)``) → :func:`run_one` in a
-worker (:mod:`.worker`) → one CSV row, appended, flushed and fsync'ed in the parent as each
-run finishes (:mod:`.results`, orchestrated by :mod:`.run`).
+→ a :class:`RunSpec` per run, built as it is submitted (:meth:`SweepConfig.iter_runs`) →
+an executor of :mod:`exo_mj.parallel` (``LocalExecutor``, or ``DaskExecutor`` passed as
+``run_sweep(..., executor=...)``) → :func:`run_one` in a worker (:mod:`.worker`) → one CSV
+row, appended, flushed and fsync'ed in the parent as each run finishes, and not kept: the
+parent holds no row (:mod:`.results`, orchestrated by :mod:`.run`).
 Nothing that finished is lost to a crash, a killed worker or Ctrl-C; a run that raises or
 diverges is recorded as ``failed`` with its error.
 """

@@ -104,8 +104,8 @@ class SweepResult:
 
     @property
     def rows(self) -> list[dict[str, str]]:
-        """:meth:`iter_rows` as a list, read from results.csv on each access (about 7 KiB a row
-        in memory: iterate :meth:`iter_rows` for a large sweep)."""
+        """:meth:`iter_rows` as a list, read from results.csv on each access (a few kB a row in
+        memory: iterate :meth:`iter_rows` for a large sweep)."""
         return list(self.iter_rows())
 
     def summary(self) -> str:
@@ -157,8 +157,8 @@ def run_sweep(
 ) -> SweepResult:
     """Run every run of ``cfg`` not yet in ``DIR/results.csv``; append each as it finishes.
 
-    Memory does not grow with the number of runs but by a few 8-byte numbers per run: the
-    runs are generated from ``cfg`` twice (once for their ids, which find duplicates and what
+    The parent's memory grows by a few 8-byte numbers per run, no more (no row, no run list):
+    the runs are generated from ``cfg`` twice (once for their ids, which find duplicates and what
     results.csv already holds, once to submit them, at most a few at a time), a finished row
     goes to results.csv and nowhere else, and the summary is one pass over the file at the end.
 
