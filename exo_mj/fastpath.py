@@ -15,7 +15,8 @@ How the callbacks reach their data
     slot per bound ``mjData``, which its plugin fills on ``__enter__`` and clears on
     ``__exit__``: the parameter vector of its model, dt, the torque handed from act_dyn to
     act_bias, the address of the ``mjData`` (``MjData._address``) and the addresses of the
-    elements of ``act``, ``act_dot``, ``qpos``, ``qvel`` and ``ctrl`` they use.  A callback
+    elements of ``act``, ``act_dot``, ``qpos``, ``qvel``, ``ctrl``, ``qfrc_passive``, ``qfrc_bias``
+    and ``qfrc_applied`` they use.  A callback
     finds the slot of its ``d`` by address (the slot of the previous callback first, so one
     comparison when a single data is stepped); one for an ``mjData`` without a slot touches
     nothing and is counted, like the Python plugin.  Nothing else is shared, so any number of
@@ -85,11 +86,15 @@ C_QVEL = 4  #: &d->qvel[knee dof]
 C_CTRL = 5  #: &d->ctrl[cylinder]
 C_CYLINDER = 6  #: actuator id of the cylinder
 C_FRICTION = 7  #: actuator id of the friction term
-N_CTX_INT = 8
+C_PASSIVE = 8  #: &d->qfrc_passive[knee dof]
+C_BIAS = 9  #: &d->qfrc_bias[knee dof]
+C_APPLIED = 10  #: &d->qfrc_applied[knee dof]
+N_CTX_INT = 11
 # Float part of a slot: the parameter vector (hydraulics.I_* indices), then:
 F_DT = hy.N_PARAMS  #: physics time step [s]
-F_TAU = hy.N_PARAMS + 1  #: τ_cyl(P⁺) [N·m], written by act_dyn, returned by act_bias
-N_CTX_FLOAT = hy.N_PARAMS + 2
+F_TAU = hy.N_PARAMS + 1  #: the step's τ_cyl [N·m], written by act_dyn, returned by act_bias
+F_INERTIA = hy.N_PARAMS + 2  #: M + dt·B of the knee [kg·m²] (HydraulicPlugin.step_inertia_kgm2)
+N_CTX_FLOAT = hy.N_PARAMS + 3
 
 _CTX_INT = np.zeros(N_HEADER + N_SLOTS * N_CTX_INT, dtype=np.int64)
 _CTX_FLOAT = np.zeros(N_SLOTS * N_CTX_FLOAT, dtype=np.float64)
@@ -177,7 +182,7 @@ register_jitable((_find_slot,))
 
 def _make_callbacks(source_digest: int) -> Callbacks:
     def act_dyn(m, d, act_id):
-        """HydraulicPlugin._act_dyn: act_dot of [P1, P2, x_v] from the implicit step, stash τ(P⁺)."""
+        """HydraulicPlugin._act_dyn: act_dot of [P1, P2, x_v] from the step, stash the step's τ_cyl."""
         ci = carray(_ctx_int(), (N_HEADER + N_SLOTS * N_CTX_INT,))
         s = _find_slot(ci, _address(d))
         if s < 0 or ci[H_DIGEST] != source_digest:
@@ -189,14 +194,23 @@ def _make_callbacks(source_digest: int) -> Callbacks:
         cf = carray(_ctx_float(), (N_SLOTS * N_CTX_FLOAT,))[s * N_CTX_FLOAT : (s + 1) * N_CTX_FLOAT]
         act = carray(_f64_at(ci[si + C_ACT]), (3,))
         act_dot = carray(_f64_at(ci[si + C_ACT_DOT]), (3,))
+        qdot = _f64_at(ci[si + C_QVEL])[0]
+        other = (
+            _f64_at(ci[si + C_PASSIVE])[0]
+            - _f64_at(ci[si + C_BIAS])[0]
+            + _f64_at(ci[si + C_APPLIED])[0]
+            + hy.friction_torque_kernel(qdot, cf)
+        )
         r1, r2, rv, tau = hy.actuator_update_kernel(
             _f64_at(ci[si + C_QPOS])[0],
-            _f64_at(ci[si + C_QVEL])[0],
+            qdot,
             _f64_at(ci[si + C_CTRL])[0],
             act[0],
             act[1],
             act[2],
             cf[F_DT],
+            cf[F_INERTIA],
+            other,
             cf,
         )
         act_dot[0] = r1
@@ -206,7 +220,7 @@ def _make_callbacks(source_digest: int) -> Callbacks:
         return 0.0
 
     def act_bias(m, d, act_id):
-        """HydraulicPlugin._act_bias: τ_cyl(P⁺) for the cylinder, Coulomb friction for its actuator."""
+        """HydraulicPlugin._act_bias: the step's τ_cyl for the cylinder, Coulomb friction for its actuator."""
         ci = carray(_ctx_int(), (N_HEADER + N_SLOTS * N_CTX_INT,))
         s = _find_slot(ci, _address(d))
         if s < 0 or ci[H_DIGEST] != source_digest:
@@ -286,6 +300,10 @@ class FastHydraulicPlugin(HydraulicPlugin):
         _CTX_INT[si + C_QPOS] = _element_address(d.qpos, ids.qpos_adr)
         _CTX_INT[si + C_QVEL] = _element_address(d.qvel, ids.dof_adr)
         _CTX_INT[si + C_CTRL] = _element_address(d.ctrl, ids.cylinder)
+        _CTX_INT[si + C_PASSIVE] = _element_address(d.qfrc_passive, ids.dof_adr)
+        _CTX_INT[si + C_BIAS] = _element_address(d.qfrc_bias, ids.dof_adr)
+        _CTX_INT[si + C_APPLIED] = _element_address(d.qfrc_applied, ids.dof_adr)
+        cf[F_INERTIA] = self.step_inertia_kgm2
         _CTX_INT[si + C_CYLINDER] = ids.cylinder
         _CTX_INT[si + C_FRICTION] = ids.friction
         _CTX_INT[H_DIGEST] = SOURCE_DIGEST

@@ -27,16 +27,29 @@ coefficient 2·Cn damps the oil-column mode, which a zero-lap valve with no leak
 almost undamped (docs/notes.md §2).  Unlike cross-piston leakage it keeps the meter-in chamber
 pressurised when the load overruns (no cavitation in fast flexion).
 
-Time stepping (one physics step of length dt, MuJoCo Euler):
-  1. spool: backward Euler, x_v⁺ = (x_v + dt·ω_v·sat(u)) / (1 + dt·ω_v);
-  2. pressures: one linearly-implicit (Rosenbrock–Euler) step of Eq. 1 at fixed q, q̇ and x_v⁺,
-     (I − dt·∂f/∂P)·ΔP = dt·f(P), followed by the cavitation floor.  ∂Q/∂P ≤ 0 on every
-     branch, so the step is unconditionally stable for the stiff orifice terms;
-  3. the torque on the knee uses the *updated* pressures P⁺ ("symplectic" coupling, docs/notes.md §2),
-     so MuJoCo's velocity update sees τ(P⁺).
+Time stepping (one physics step of length dt, MuJoCo Euler; docs/performance.md "The step"):
+  1. spool: the exact solution with u held over the step (it is held for a whole control
+     sample), x_v⁺ = s + (x_v − s)·e^(−ω_v·dt), s = sat(u), and its mean over the step
+     x̄_v = s + (x_v − s)·(1 − e^(−ω_v·dt))/(ω_v·dt), which meters the flow of the step;
+  2. kick: the knee velocity at the end of the step, as MuJoCo's Euler update will make it,
+     q̇⁺ = q̇ + dt·(τ_cyl(P) + τ_other)/(M + dt·B), where τ_other = qfrc_passive − qfrc_bias +
+     qfrc_applied + the Coulomb term, all computed when MuJoCo calls act_dyn; M is the knee's
+     generalised inertia (constant: one hinge, rigid subtree) and B its joint damping, which
+     MuJoCo's Euler takes implicitly;
+  3. drift: the pressures advance with q̇⁺, at q + dt/2·q̇⁺ and x̄_v, by one step of the
+     two-stage Rosenbrock method ROS2 (γ = 1 + 1/√2; L-stable for the stiff orifice terms and
+     second order with any Jacobian: J. G. Verwer, E. J. Spee, J. G. Blom and W. Hundsdorfer,
+     SIAM J. Sci. Comput. 20 (1999) 1456-1480), then the cavitation floor;
+  4. the torque of the step is τ_cyl(P) of the pressures at its start.
+This is the Störmer-Verlet (leapfrog) arrangement: the pressures are, like q, positions at the
+step boundaries, q̇ is a half-step velocity, and MuJoCo's q⁺ = q + dt·q̇⁺ is the same drift;
+it is second order and, for the oil column's conservative part, symplectic.  Forces MuJoCo
+adds after the actuators are not in the kick: joint-limit (constraint) forces and Cartesian
+``xfrc_applied`` (the viewer's perturbations).  While one acts, the pressures drift with a
+velocity that misses it (first order in dt, and only then).
 The plugin writes act_dot = (state⁺ − state)/dt, so MuJoCo's own explicit update of ``d.act``
-lands exactly on the implicit step; the pressures therefore live in MuJoCo's state (keyframes,
-``mj_getState``/``mj_setState``).
+lands exactly on the step; the pressures therefore live in MuJoCo's state (keyframes,
+``mj_getState``/``mj_setState``), and the step is a function of that state alone.
 
 Single source of truth.  The equations live once, in the ``*_kernel`` functions below.  They
 are plain Python on floats and take the parameters as a *parameter vector* ``prm`` (the
@@ -126,7 +139,7 @@ def orifice_root(dp_pa: float, laminar_dp_pa: float) -> tuple[float, float]:
     """g(Δp) and dg/dΔp of the signed orifice root [√Pa, 1/√Pa] (see module docstring)."""
     if laminar_dp_pa > 0.0:
         s = dp_pa * dp_pa + laminar_dp_pa * laminar_dp_pa
-        r = s**-0.25
+        r = 1.0 / math.sqrt(math.sqrt(s))  # s^(-1/4); two correctly rounded roots, cheaper than pow
         # d/dΔp [Δp·s^(-1/4)] = s^(-5/4)·(Δp²/2 + Δp_lam²)
         return dp_pa * r, r * (0.5 * dp_pa * dp_pa + laminar_dp_pa * laminar_dp_pa) / s
     a = abs(dp_pa)
@@ -179,43 +192,65 @@ def pressure_rates_kernel(
     )
 
 
-def spool_step_kernel(xv: float, u: float, dt_s: float, prm: ParamVector) -> float:
-    """x_v after one backward-Euler step of ẋ_v = ω_v(sat(u) − x_v); sat(u) for an ideal valve."""
+def spool_step_kernel(xv: float, u: float, dt_s: float, prm: ParamVector) -> tuple[float, float]:
+    """x_v at the end of a step of ẋ_v = ω_v(sat(u) − x_v) with u held, and its mean over the step
+    (exact; both sat(u) for an ideal valve, ω_v = 0)."""
     lim = prm[I_VALVE_LIMIT]
     u_sat = lim if u > lim else (-lim if u < -lim else u)
     w = prm[I_SPOOL_BANDWIDTH_RAD_S]
     if w <= 0.0:
-        return u_sat
+        return u_sat, u_sat
     a = dt_s * w
-    return (xv + a * u_sat) / (1.0 + a)
+    return u_sat + (xv - u_sat) * math.exp(-a), u_sat + (xv - u_sat) * (-math.expm1(-a) / a)
+
+
+#: γ of ROS2 (:func:`pressure_step_kernel`): 1 + 1/√2, the L-stable choice.
+ROS2_GAMMA = 1.0 + 1.0 / math.sqrt(2.0)
 
 
 def pressure_step_kernel(
     q_rad: float, qdot_rad_s: float, xv: float, p1_pa: float, p2_pa: float, dt_s: float, prm: ParamVector
 ) -> tuple[float, float]:
-    """P1⁺, P2⁺ after one linearly-implicit Euler step of Eq. 1, clamped at the cavitation floor."""
+    """P1⁺, P2⁺ after one ROS2 step of Eq. 1 at fixed q, q̇ and x_v, clamped at the cavitation floor.
+
+    ROS2: W = I − γ·dt·J with J = ∂f/∂P at the start (2×2, closed-form solve), W·k1 = f(P),
+    W·k2 = f(P + dt·k1) − 2·k1, P⁺ = P + dt·(3/2·k1 + 1/2·k2).  The stage P + dt·k1 is clamped
+    at the floor too, since the orifice root is evaluated there.
+    """
     v1, v2 = chamber_volumes_kernel(q_rad, prm)
     q1, q2, dq1, dq2 = valve_flows_kernel(xv, p1_pa, p2_pa, prm)
     cl = prm[I_LEAKAGE_M3_S_PA]
-    ql = cl * (p1_pa - p2_pa)
     n1, n2 = null_leakage_kernel(p1_pa, p2_pa, prm)
     dn = 2.0 * prm[I_NULL_LEAKAGE_M3_S_PA]  # −∂QNi/∂Pi
     c1 = prm[I_BULK_MODULUS_PA] / v1
     c2 = prm[I_BULK_MODULUS_PA] / v2
-    sh = prm[I_MOMENT_ARM_M] * qdot_rad_s
-    f1 = c1 * (prm[I_AREA_1_M2] * sh + q1 - ql + n1)
-    f2 = c2 * (-prm[I_AREA_2_M2] * sh - q2 + ql + n2)
-    # (I − dt·J) ΔP = dt·f with J = ∂f/∂P (2×2, closed-form solve).
-    a11 = 1.0 - dt_s * c1 * (dq1 - cl - dn)
-    a12 = -dt_s * c1 * cl
-    a21 = -dt_s * c2 * cl
-    a22 = 1.0 - dt_s * c2 * (-dq2 - cl - dn)
+    piston1 = prm[I_AREA_1_M2] * prm[I_MOMENT_ARM_M] * qdot_rad_s
+    piston2 = -prm[I_AREA_2_M2] * prm[I_MOMENT_ARM_M] * qdot_rad_s
+    ql = cl * (p1_pa - p2_pa)
+    f1 = c1 * (piston1 + q1 - ql + n1)
+    f2 = c2 * (piston2 - q2 + ql + n2)
+    g = ROS2_GAMMA * dt_s
+    a11 = 1.0 - g * c1 * (dq1 - cl - dn)
+    a12 = -g * c1 * cl
+    a21 = -g * c2 * cl
+    a22 = 1.0 - g * c2 * (-dq2 - cl - dn)
     det = a11 * a22 - a12 * a21
-    b1 = dt_s * f1
-    b2 = dt_s * f2
+    k1 = (f1 * a22 - a12 * f2) / det
+    k2 = (a11 * f2 - a21 * f1) / det
     floor = prm[I_CAVITATION_PA]
-    p1n = p1_pa + (b1 * a22 - a12 * b2) / det
-    p2n = p2_pa + (a11 * b2 - a21 * b1) / det
+    s1 = p1_pa + dt_s * k1
+    s2 = p2_pa + dt_s * k2
+    s1 = s1 if s1 > floor else floor
+    s2 = s2 if s2 > floor else floor
+    r1, r2, _, _ = valve_flows_kernel(xv, s1, s2, prm)
+    m1, m2 = null_leakage_kernel(s1, s2, prm)
+    qls = cl * (s1 - s2)
+    e1 = c1 * (piston1 + r1 - qls + m1) - 2.0 * k1
+    e2 = c2 * (piston2 - r2 + qls + m2) - 2.0 * k2
+    l1 = (e1 * a22 - a12 * e2) / det
+    l2 = (a11 * e2 - a21 * e1) / det
+    p1n = p1_pa + dt_s * (1.5 * k1 + 0.5 * l1)
+    p2n = p2_pa + dt_s * (1.5 * k2 + 0.5 * l2)
     return (p1n if p1n > floor else floor), (p2n if p2n > floor else floor)
 
 
@@ -230,16 +265,29 @@ def friction_torque_kernel(qdot_rad_s: float, prm: ParamVector) -> float:
 
 
 def actuator_update_kernel(
-    q_rad: float, qdot_rad_s: float, u: float, p1_pa: float, p2_pa: float, xv: float, dt_s: float, prm: ParamVector
+    q_rad: float,
+    qdot_rad_s: float,
+    u: float,
+    p1_pa: float,
+    p2_pa: float,
+    xv: float,
+    dt_s: float,
+    inertia_kgm2: float,
+    other_torque_nm: float,
+    prm: ParamVector,
 ) -> tuple[float, float, float, float]:
-    """One physics step of the actuator: (Ṗ1, Ṗ2, ẋ_v) as MuJoCo's act_dot, and τ_cyl(P⁺).
+    """One physics step of the actuator: (Ṗ1, Ṗ2, ẋ_v) as MuJoCo's act_dot, and the step's τ_cyl.
 
-    Steps 1-3 of the module docstring; the rates are (state⁺ − state)/dt, so MuJoCo's Euler
-    update of ``d.act`` lands on the implicit step.  Both plugins call exactly this.
+    Steps 1-4 of the module docstring.  ``inertia_kgm2``: M + dt·B of the knee (what MuJoCo's
+    Euler divides by); ``other_torque_nm``: every other torque on the knee at the step's start
+    [N·m].  The rates are (state⁺ − state)/dt, so MuJoCo's Euler update of ``d.act`` lands on
+    the step.  Both plugins call exactly this.
     """
-    xv_new = spool_step_kernel(xv, u, dt_s, prm)
-    p1n, p2n = pressure_step_kernel(q_rad, qdot_rad_s, xv_new, p1_pa, p2_pa, dt_s, prm)
-    return (p1n - p1_pa) / dt_s, (p2n - p2_pa) / dt_s, (xv_new - xv) / dt_s, cylinder_torque_kernel(p1n, p2n, prm)
+    xv_new, xv_mean = spool_step_kernel(xv, u, dt_s, prm)
+    tau = cylinder_torque_kernel(p1_pa, p2_pa, prm)
+    qdot_new = qdot_rad_s + dt_s * (tau + other_torque_nm) / inertia_kgm2
+    p1n, p2n = pressure_step_kernel(q_rad + 0.5 * dt_s * qdot_new, qdot_new, xv_mean, p1_pa, p2_pa, dt_s, prm)
+    return (p1n - p1_pa) / dt_s, (p2n - p2_pa) / dt_s, (xv_new - xv) / dt_s, tau
 
 
 #: The kernels, innermost first: what exo_mj.fastpath compiles.
@@ -266,8 +314,8 @@ def pressure_rates(
     return pressure_rates_kernel(q_rad, qdot_rad_s, xv, p1_pa, p2_pa, param_vector(hp))
 
 
-def spool_step(xv: float, u: float, dt_s: float, hp: HydraulicParams) -> float:
-    """:func:`spool_step_kernel` on a parameter record."""
+def spool_step(xv: float, u: float, dt_s: float, hp: HydraulicParams) -> tuple[float, float]:
+    """:func:`spool_step_kernel` on a parameter record: (x_v at the end of the step, its mean)."""
     return spool_step_kernel(xv, u, dt_s, param_vector(hp))
 
 
@@ -359,6 +407,31 @@ def eq1_rhs(
     return [qd, tau / inertia_kgm2, p1d, p2d]
 
 
+def knee_step_inertia(model: mujoco.MjModel, dof: int) -> float:
+    """M + dt·B of the knee dof [kg·m²]: the divisor of MuJoCo's Euler velocity update.
+
+    M is the knee's generalised inertia (armature included), constant for a hinge whose
+    subtree is rigid; B is its joint damping, which the Euler and implicitfast integrators
+    take implicitly unless ``eulerdamp`` is disabled.  The kick of the hydraulic step needs
+    the knee's row of M to be diagonal (no other dof in its subtree); a model where it is not
+    is refused.
+    """
+    scratch = mujoco.MjData(model)
+    mujoco.mj_fwdPosition(model, scratch)  # builds M; calls no actuator callback
+    full = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, scratch, full)
+    row = np.delete(full[dof], dof)
+    if np.any(np.abs(row) > 1e-12 * full[dof, dof]):
+        raise ValueError(
+            "the knee's generalised inertia couples to another dof; the hydraulic step needs a rigid shank"
+        )
+    damping = float(model.dof_damping[dof])
+    euler = model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
+    if euler and model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP:
+        damping = 0.0
+    return float(full[dof, dof]) + float(model.opt.timestep) * damping
+
+
 @dataclass(frozen=True)
 class PluginIds:
     """Indices the plugin needs, looked up by name once."""
@@ -438,12 +511,17 @@ class HydraulicPlugin:
         self.ids = ids
         self.dt_s = float(model.opt.timestep)
         self._prm = param_vector(hp)
+        #: M + dt·B of the knee [kg·m²]: what MuJoCo's Euler update divides the knee's torque by.
+        self.step_inertia_kgm2 = knee_step_inertia(model, ids.dof_adr)
         # Views bound once: the callbacks run every physics step.
         self._act = data.act
         self._act_dot = data.act_dot
         self._ctrl = data.ctrl
         self._qpos = data.qpos
         self._qvel = data.qvel
+        self._qfrc_passive = data.qfrc_passive
+        self._qfrc_bias = data.qfrc_bias
+        self._qfrc_applied = data.qfrc_applied
         self._tau_nm = 0.0
         self._foreign_at_enter: int | None = None  # the process-wide count when bound
         self._foreign = 0  # foreign calls while this plugin was bound (frozen on exit)
@@ -460,19 +538,30 @@ class HydraulicPlugin:
         dt = self.dt_s
         # Python floats, not numpy scalars: arithmetic on the latter is ~3x slower.
         p1, p2, xv = self._act[a : a + 3].tolist()
+        dof = ids.dof_adr
+        qdot = self._qvel.item(dof)
+        # MuJoCo has run its position and velocity stages: the knee's other torques are known.
+        other = (
+            self._qfrc_passive.item(dof)
+            - self._qfrc_bias.item(dof)
+            + self._qfrc_applied.item(dof)
+            + friction_torque_kernel(qdot, self._prm)
+        )
         r1, r2, rv, tau = actuator_update_kernel(
             self._qpos.item(ids.qpos_adr),
-            self._qvel.item(ids.dof_adr),
+            qdot,
             self._ctrl.item(act_id),
             p1,
             p2,
             xv,
             dt,
+            self.step_inertia_kgm2,
+            other,
             self._prm,
         )
         self._act_dot[a : a + 3] = (r1, r2, rv)
-        # MuJoCo evaluates activation dynamics before actuator forces in every mj_forward, so
-        # _act_bias below returns the torque of the *updated* pressures (symplectic coupling).
+        # MuJoCo evaluates activation dynamics before actuator forces in every mj_forward;
+        # _act_bias below returns the step's torque, τ_cyl of the pressures at its start.
         self._tau_nm = tau
         return 0.0  # ignored by MuJoCo for actdim > 1
 

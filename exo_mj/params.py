@@ -28,9 +28,9 @@ MAX_DURATION_S = 3600.0
 MAX_PAYLOAD_KG = 200.0
 
 #: Coarsest MuJoCo timestep the plant's accuracy tests cover [s] (tests/test_plant.py holds the
-#: plant within 1 % of Ps of a Radau solution of Eq. 1 at the default 0.5 ms); a model with a
+#: plant within 0.3 % of Ps of a Radau solution of Eq. 1 at the default 1 ms); a model with a
 #: coarser <option timestep> runs, with a warning in result.json.
-TESTED_TIMESTEP_MAX_S = 5e-4
+TESTED_TIMESTEP_MAX_S = 1e-3
 
 
 def chamber_volumes(

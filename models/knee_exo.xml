@@ -18,13 +18,13 @@
 <mujoco model="knee_exo">
   <compiler angle="radian" autolimits="true"/>
 
-  <!-- 0.5 ms physics step, chosen from the work-precision diagram of exo-mj bench (its precision option,
-       docs/performance.md): the largest step at which the pressure error against a stiff Radau
-       solution of Eq. 1 stays below 1 % of Ps (0.45 %) and every Table 1 row stays within 0.5 %
-       of the finest step's (0.17 %; 1 ms moves a row by 2.7 %).  Euler (or implicitfast) is
-       required: the hydraulic plugin writes act_dot so that MuJoCo's explicit activation update
-       lands exactly on its implicit pressure step. -->
-  <option timestep="0.0005" integrator="Euler" gravity="0 0 -9.81"/>
+  <!-- 1 ms physics step, chosen from the work-precision diagram of exo-mj bench (its precision option,
+       over human seeds 0-2; docs/performance.md): the largest step at which the pressure error
+       against a stiff Radau solution of Eq. 1 stays below 1 % of Ps (0.15 %) and every Table 1 row
+       of every seed stays within 0.5 % of the finest step's (0.23 %; 2 ms: 1.1 % of Ps and 1.0 %).
+       Euler (or implicitfast) is required: the hydraulic plugin writes act_dot so that MuJoCo's
+       explicit activation update lands exactly on its leapfrog pressure step. -->
+  <option timestep="0.001" integrator="Euler" gravity="0 0 -9.81"/>
 
   <default>
     <default class="visual">

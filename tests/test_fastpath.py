@@ -101,7 +101,7 @@ def test_kernels_agree_at_random_states(fp, km, laminar_dp_pa):
             ("pressure_step_kernel", (q, qd, xv, p1, p2, dt)),
             ("cylinder_torque_kernel", (p1, p2)),
             ("friction_torque_kernel", (qd,)),
-            ("actuator_update_kernel", (q, qd, u, p1, p2, xv, dt)),
+            ("actuator_update_kernel", (q, qd, u, p1, p2, xv, dt, rng.uniform(0.1, 2.0), rng.uniform(-20.0, 20.0))),
         ):
             full = args if name == "orifice_root" else (*args, prm)
             want = np.atleast_1d(getattr(hy, name)(*full))

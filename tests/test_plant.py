@@ -185,18 +185,22 @@ def _radau_error(dt_s: float) -> tuple[float, float]:
 
 
 def test_plant_matches_stiff_radau_reference():
-    """Issue criterion: pressure error < 1 % of Ps and angle error < 1e-3 rad over a valve
-    sequence that reverses flow, intensifies chamber 2 above Ps and travels 0.4 rad."""
-    q_err, p_err = _radau_error(load_model().dt_s)  # the default step (0.5 ms)
-    assert p_err < 0.01
-    assert q_err < 1e-3
+    """Pressure error < 0.3 % of Ps and angle error < 1e-4 rad at the default step over a valve
+    sequence that reverses flow, intensifies chamber 2 above Ps and travels 0.4 rad.  The bounds
+    are twice the work-precision diagram's 0.15 % and 3e-5 rad at 1 ms (docs/performance.md),
+    well inside the step criterion's 1 % of Ps."""
+    q_err, p_err = _radau_error(load_model().dt_s)  # the default step (1 ms)
+    assert p_err < 0.003
+    assert q_err < 1e-4
 
 
 def test_halving_dt_does_not_increase_error():
-    """First-order scheme: halving dt should roughly halve the error; require it not to grow
-    (and to shrink by at least 25 %, which a broken coupling would not)."""
-    e1 = _radau_error(1e-3)
-    e2 = _radau_error(5e-4)
+    """The step is second order for smooth flows, but Eq. 1's pure orifice root (no laminar
+    region) has no derivative at Δp = 0, which the sequence crosses when it reverses the flow
+    and intensifies chamber 2, so here the error falls about as dt: halving dt should about
+    halve it; require a fall of at least 25 % (a broken coupling does not converge)."""
+    e1 = _radau_error(2e-3)
+    e2 = _radau_error(1e-3)
     assert e2[0] <= 0.75 * e1[0]
     assert e2[1] <= 0.75 * e1[1]
 
@@ -369,7 +373,7 @@ def test_null_leakage_damping_matches_linearisation(write_model):
     km = load_model(write_model(xml))
     hp, mech = km.hyd, km.mech
     m = km.model
-    m.opt.timestep = 2.5e-4  # half the default: the test is of the physics; the step's error is Radau's test
+    m.opt.timestep = 2.5e-4  # a quarter of the default: the test is of the physics; the step's error is Radau's test
     m.dof_damping[km.knee_dof] = 0.0
     k = mech.interface_stiffness_nm_rad
     p_mid = 0.5 * (hp.supply_pressure_pa + hp.return_pressure_pa)
@@ -407,9 +411,10 @@ def test_null_leakage_damping_matches_linearisation(write_model):
 
 def test_mjcf_sensors_agree_with_the_plugin():
     """The cylinder torque reaches MuJoCo as *actuator* force: the MJCF's actuatorfrc sensor
-    reads −h(A1·P1⁺ − A2·P2⁺) of the plugin's updated pressures, and the joint/tendon sensors
-    read the state (exact to 1e-9 relative: same numbers through MuJoCo's sensor pipeline)."""
-    from exo_mj.hydraulics import cylinder_torque_nm, pressure_step, spool_step
+    reads −h(A1·P1 − A2·P2) of the pressures at the step's start (the torque of the step), and
+    the joint/tendon sensors read the state (exact to 1e-9 relative: same numbers through
+    MuJoCo's sensor pipeline)."""
+    from exo_mj.hydraulics import cylinder_torque_nm
 
     km = load_model()
     m = km.model
@@ -420,10 +425,8 @@ def test_mjcf_sensors_agree_with_the_plugin():
     with km.plugin(d):
         mujoco.mj_forward(m, d)
     a = km.plugin_ids.act_adr
-    xv = spool_step(d.act[a + 2], 0.2, m.opt.timestep, km.hyd)
-    p1, p2 = pressure_step(0.3, 0.05, xv, d.act[a], d.act[a + 1], m.opt.timestep, km.hyd)
     sd, adr = d.sensordata, km.sensor_adr
-    assert sd[adr["cylinder_torque"]] == pytest.approx(cylinder_torque_nm(p1, p2, km.hyd), rel=1e-9)
+    assert sd[adr["cylinder_torque"]] == pytest.approx(cylinder_torque_nm(d.act[a], d.act[a + 1], km.hyd), rel=1e-9)
     assert sd[adr["knee_q"]] == pytest.approx(0.3, rel=1e-12)
     assert sd[adr["knee_qdot"]] == pytest.approx(0.05, rel=1e-12)
     assert sd[adr["human_q"]] == pytest.approx(0.35, rel=1e-12)

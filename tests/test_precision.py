@@ -25,14 +25,16 @@ def test_plant_error_equals_the_independent_radau_check():
     assert dq == pytest.approx(dq_test, rel=1e-4)
 
 
-def test_plant_error_is_first_order_in_the_step():
-    """The plant's step is linearly-implicit Euler (first order): doubling dt from 0.25 to
-    0.5 ms must double the pressure and angle errors, within 1.6–2.4× (the error constant
-    is not yet exactly asymptotic at these steps)."""
+def test_plant_error_grows_with_the_step():
+    """Doubling the step from 0.5 to 1 ms and from 1 to 2 ms must increase the pressure and angle
+    errors at least 1.5-fold: the step converges.  (It is second order for smooth flows; the
+    pure orifice root of Eq. 1 has no derivative at Δp = 0, which the sequence crosses, so the
+    ratios lie between first and above second order, 2.0–7.5 when measured.)"""
     ref = P.eq1_reference()
-    fine, coarse = P.plant_error(2.5e-4, ref), P.plant_error(5e-4, ref)
-    for f, c in zip(fine, coarse):
-        assert 1.6 < c / f < 2.4
+    errs = [P.plant_error(dt, ref) for dt in (5e-4, 1e-3, 2e-3)]
+    for fine, coarse in zip(errs, errs[1:]):
+        for f, c in zip(fine, coarse):
+            assert c > 1.5 * f
 
 
 @pytest.mark.parametrize("dt", [3e-3, 0.02, 0.0])

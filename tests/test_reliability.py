@@ -77,7 +77,7 @@ def test_two_concurrent_runs_one_refused_the_other_whole(tmp_path):
     # A 600 s run takes seconds at the default step; at a 1/16 ms step it takes long enough for
     # the second command to start while it runs on any machine.
     slow = tmp_path / "slow.xml"
-    slow.write_text(DEFAULT_MODEL_PATH.read_text().replace('timestep="0.0005"', 'timestep="0.0000625"'))
+    slow.write_text(DEFAULT_MODEL_PATH.read_text().replace('timestep="0.001"', 'timestep="0.0000625"'))
     first = subprocess.Popen([*PY, "run", "--experiment", "set3", "--duration", "600", "--no-rrd",
                               "--model", str(slow), "--out", str(out)],
                              stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)  # fmt: skip
@@ -353,14 +353,14 @@ def test_negative_hmi_stiffness_in_the_mjcf_is_refused(tmp_path, capsys):
 def test_coarse_timestep_runs_with_a_warning(tmp_path, capsys):
     from exo_mj.params import TESTED_TIMESTEP_MAX_S
 
-    model = _edited_model(tmp_path, r'timestep="[^"]*"', 'timestep="0.001"')
-    assert 0.001 > TESTED_TIMESTEP_MAX_S
+    model = _edited_model(tmp_path, r'timestep="[^"]*"', 'timestep="0.002"')
+    assert 0.002 > TESTED_TIMESTEP_MAX_S
     code = main(["run", "--experiment", "set3", "--duration", "0.3", "--model", str(model),
                  "--out", str(tmp_path / "o")])  # fmt: skip
     err = capsys.readouterr().err
     doc = json.loads((tmp_path / "o" / "result.json").read_text())
     assert code == 0 and "coarser than" in err
-    assert any("timestep 0.001 s" in w for w in doc["warnings"])
+    assert any("timestep 0.002 s" in w for w in doc["warnings"])
 
 
 # --------------------------------------------------------------------------- table1 and identify

@@ -131,7 +131,8 @@ def test_divergence_ends_both_loops_alike(tmp_path, settle_s):
     a, b = _both(make, duration_s=1.0, q0_rad=0.0, settle_s=settle_s, record_poses=False)
     assert a[0].status == "failed" and "diverged at t =" in a[0].message
     assert ("settling" in a[0].message) == (settle_s > 0)
-    assert a[0].physics_steps > 40  # not in the first sample: the check inside a later call
+    per_sample = round(0.01 / make()[0].dt_s)  # physics steps of one 10 ms sample
+    assert a[0].physics_steps > per_sample  # not in the first sample: the check inside a later call
     _assert_same(a, b)
 
 
