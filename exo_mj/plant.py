@@ -66,7 +66,8 @@ class PlantTruth(NamedTuple):
     Attributes:
         t_s: sampling instant t_k = k·ts [s].
         q_rad: knee angle [rad].
-        qdot_rad_s: knee velocity [rad/s].
+        qdot_rad_s: knee velocity [rad/s]: MuJoCo's qvel, which the leapfrog step of the
+            hydraulics makes the mean velocity of the last physics step (dt/2 behind t_k).
         qh_rad: human limb angle θ_h [rad]: the intent q_h(t_k) for the motion source, the
             limb's own angle for the impedance human.
         f_hm: interaction torque K·(θ_h − q) about the knee [N·m].
