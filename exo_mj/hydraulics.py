@@ -407,19 +407,20 @@ def eq1_rhs(
     return [qd, tau / inertia_kgm2, p1d, p2d]
 
 
-def knee_step_inertia(model: mujoco.MjModel, dof: int) -> float:
+def knee_step_inertia(model: mujoco.MjModel, data: mujoco.MjData, dof: int) -> float:
     """M + dt·B of the knee dof [kg·m²]: the divisor of MuJoCo's Euler velocity update.
 
     M is the knee's generalised inertia (armature included), constant for a hinge whose
     subtree is rigid; B is its joint damping, which the Euler and implicitfast integrators
     take implicitly unless ``eulerdamp`` is disabled.  The kick of the hydraulic step needs
     the knee's row of M to be diagonal (no other dof in its subtree); a model where it is not
-    is refused.
+    is refused.  Runs MuJoCo's position stage on ``data`` (it builds M from ``qpos``, which it
+    does not change, and calls no actuator callback); a scratch MjData would cost a millisecond
+    per plugin.
     """
-    scratch = mujoco.MjData(model)
-    mujoco.mj_fwdPosition(model, scratch)  # builds M; calls no actuator callback
+    mujoco.mj_fwdPosition(model, data)
     full = np.zeros((model.nv, model.nv))
-    mujoco.mj_fullM(model, scratch, full)
+    mujoco.mj_fullM(model, data, full)
     row = np.delete(full[dof], dof)
     if np.any(np.abs(row) > 1e-12 * full[dof, dof]):
         raise ValueError(
@@ -512,7 +513,7 @@ class HydraulicPlugin:
         self.dt_s = float(model.opt.timestep)
         self._prm = param_vector(hp)
         #: M + dt·B of the knee [kg·m²]: what MuJoCo's Euler update divides the knee's torque by.
-        self.step_inertia_kgm2 = knee_step_inertia(model, ids.dof_adr)
+        self.step_inertia_kgm2 = knee_step_inertia(model, data, ids.dof_adr)
         # Views bound once: the callbacks run every physics step.
         self._act = data.act
         self._act_dot = data.act_dot
