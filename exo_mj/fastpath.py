@@ -286,10 +286,11 @@ class FastHydraulicPlugin(HydraulicPlugin):
 
     def _install(self) -> None:
         ids, d = self.ids, self.data
-        free = [s for s in range(N_SLOTS) if _slot_data(s) == 0]
-        if not free:
+        # The C_DATA entry of every slot (one strided view; a Python scan of 1024 slots took 3 ms).
+        free = np.flatnonzero(_CTX_INT[N_HEADER + C_DATA :: N_CTX_INT][:N_SLOTS] == 0)
+        if free.size == 0:
             raise RuntimeError(f"the native hydraulic plugin serves at most {N_SLOTS} MjData at a time")
-        s = free[0]
+        s = int(free[0])
         si = N_HEADER + s * N_CTX_INT
         cf = _CTX_FLOAT[s * N_CTX_FLOAT : (s + 1) * N_CTX_FLOAT]
         cf[: hy.N_PARAMS] = self._prm
