@@ -14,7 +14,7 @@ from scipy.optimize import brentq
 from exo_mj.human import Hold, SumOfSines
 from exo_mj.hydraulics import eq1_rhs, null_pressures, orifice_root, pressure_rates
 from exo_mj.jit import numba_available
-from exo_mj.model import ModelError, load_model
+from exo_mj.model import ModelError, load_model, make_plugin
 from exo_mj.params import SensorParams
 from exo_mj.sim import initial_state, simulate
 
@@ -431,3 +431,71 @@ def test_mjcf_sensors_agree_with_the_plugin():
     assert sd[adr["knee_qdot"]] == pytest.approx(0.05, rel=1e-12)
     assert sd[adr["human_q"]] == pytest.approx(0.35, rel=1e-12)
     assert sd[adr["hmi_deflection"]] == pytest.approx(0.05, rel=1e-9)
+
+
+def _free_response(dt_s: float, *, coulomb_nm: float | None, damping_nms: float | None) -> np.ndarray:
+    """q, P1, P2 at the 10 ms samples over 0.3 s: valve held at u = 0.05 from rest plus a
+    0.2 rad/s kick, human detached, the step ``dt_s`` set before the plugin is made."""
+    km = load_model(
+        interface_stiffness_nm_rad=0.0, hyd_overrides=None if coulomb_nm is None else {"knee_coulomb_nm": coulomb_nm}
+    )
+    m = km.model
+    m.opt.timestep = dt_s
+    if damping_nms is not None:
+        m.dof_damping[km.knee_dof] = damping_nms
+    d = mujoco.MjData(m)
+    initial_state(km, d, 0.3, 0.3)
+    d.qvel[km.knee_dof] = 0.2
+    d.ctrl[km.plugin_ids.cylinder] = 0.05
+    a = km.plugin_ids.act_adr
+    rows = []
+    with km.plugin(d):
+        for _ in range(30):
+            mujoco.mj_step(m, d, nstep=int(round(0.01 / dt_s)))
+            rows.append([d.qpos[km.knee_qpos], d.act[a], d.act[a + 1]])
+    return np.array(rows)
+
+
+def test_hydraulic_step_is_second_order():
+    """Without the two dissipative terms MuJoCo and the plugin take first order on purpose
+    (joint damping, implicit in MuJoCo's Euler; the Coulomb term, at the last step's
+    velocity), the leapfrog step with ROS2 pressures converges at second order: halving dt from
+    1 to 0.5 ms divides the error in q, P1 and P2 (against a 0.01 ms step) by 4, within 3.5–4.5.
+    With the default damping and Coulomb term the error still falls, but towards first order."""
+    kw = {"coulomb_nm": 0.0, "damping_nms": 0.0}
+    ref = _free_response(1e-5, **kw)
+    e1 = np.abs(_free_response(1e-3, **kw) - ref).max(axis=0)
+    e2 = np.abs(_free_response(5e-4, **kw) - ref).max(axis=0)
+    assert np.all((3.5 < e1 / e2) & (e1 / e2 < 4.5)), e1 / e2
+    full = {"coulomb_nm": None, "damping_nms": None}
+    ref = _free_response(1e-5, **full)
+    f1 = np.abs(_free_response(1e-3, **full) - ref).max(axis=0)
+    f2 = np.abs(_free_response(5e-4, **full) - ref).max(axis=0)
+    assert np.all(f1 / f2 > 1.5), f1 / f2
+
+
+@pytest.mark.parametrize(
+    "fast", [False, pytest.param(True, marks=pytest.mark.skipif(not numba_available(), reason="numba"))]
+)
+def test_kick_predicts_mujocos_velocity_update(fast):
+    """The pressures drift with the knee velocity the plugin predicts for the end of the step;
+    it must be the velocity MuJoCo's Euler update then produces (to 1e-12 rad/s), with the
+    human spring, gravity, joint damping, the Coulomb term and an applied torque acting."""
+    km = load_model()
+    m, d = km.model, mujoco.MjData(km.model)
+    initial_state(km, d, 0.4, 0.5)
+    d.qvel[km.knee_dof] = 0.3
+    d.ctrl[km.plugin_ids.cylinder] = -0.2
+    d.qfrc_applied[km.knee_dof] = 0.7
+    dof, a = km.knee_dof, km.plugin_ids.act_adr
+    from exo_mj.hydraulics import cylinder_torque_nm, friction_torque_kernel, param_vector
+
+    with make_plugin(m, d, km.hyd, km.plugin_ids, fast=fast) as plugin:
+        for _ in range(50):
+            mujoco.mj_forward(m, d)  # what mj_step computes before it integrates
+            other = d.qfrc_passive[dof] - d.qfrc_bias[dof] + d.qfrc_applied[dof]
+            other += friction_torque_kernel(d.qvel[dof], param_vector(km.hyd))
+            tau = cylinder_torque_nm(d.act[a], d.act[a + 1], km.hyd)
+            want = d.qvel[dof] + m.opt.timestep * (tau + other) / plugin.step_inertia_kgm2
+            mujoco.mj_step(m, d)
+            assert d.qvel[dof] == pytest.approx(want, abs=1e-12)
