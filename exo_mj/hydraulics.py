@@ -46,7 +46,9 @@ step boundaries, q̇ is a half-step velocity, and MuJoCo's q⁺ = q + dt·q̇⁺
 it is second order and, for the oil column's conservative part, symplectic.  Forces MuJoCo
 adds after the actuators are not in the kick: joint-limit (constraint) forces and Cartesian
 ``xfrc_applied`` (the viewer's perturbations).  While one acts, the pressures drift with a
-velocity that misses it (first order in dt, and only then).
+velocity that misses it (first order in dt, and only then).  Two dissipative terms stay first
+order: the joint damping (MuJoCo's implicit Euler) and the Coulomb term at the last step's
+velocity; without them the step converges at second order (tests/test_plant.py).
 The plugin writes act_dot = (state⁺ − state)/dt, so MuJoCo's own explicit update of ``d.act``
 lands exactly on the step; the pressures therefore live in MuJoCo's state (keyframes,
 ``mj_getState``/``mj_setState``), and the step is a function of that state alone.
