@@ -100,6 +100,16 @@ class RerunSink:
             raise OutputError(f"cannot write the recording {p}: {parent} is not a writable directory")
 
 
+def contacts_switched_off_for_colliding_geoms(model) -> bool:
+    """Whether contacts are disabled although two geoms could collide (their contype and
+    conaffinity bits overlap): a user who added a contact geom and kept the default model's
+    ``<flag contact="disable"/>``."""
+    if not model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_CONTACT:
+        return False
+    t, a = model.geom_contype, model.geom_conaffinity
+    return bool(((t[:, None] & a[None, :]) | (a[:, None] & t[None, :])).astype(bool)[~np.eye(len(t), dtype=bool)].any())
+
+
 def plausibility_warnings(metrics: dict[str, float]) -> list[str]:
     """Signs that a run that completed is not a meaningful experiment."""
     out = []
@@ -292,6 +302,11 @@ def write_outputs(
     rrd_info = sink.describe(out_dir)
     metrics = run_metrics(traj, km.hyd.valve_limit, km.hyd.cavitation_pa, km.q_range_rad)
     warnings = plausibility_warnings(metrics)
+    if contacts_switched_off_for_colliding_geoms(km.model):
+        warnings.append(
+            "the model has geoms that can collide (contype/conaffinity set) but contacts are disabled "
+            '(<flag contact="disable"/>): they pass through each other'
+        )
     if km.dt_s > TESTED_TIMESTEP_MAX_S:
         warnings.append(
             f"the model's timestep {km.dt_s:g} s is coarser than the {TESTED_TIMESTEP_MAX_S:g} s that the "

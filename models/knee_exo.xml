@@ -23,8 +23,13 @@
        against a stiff Radau solution of Eq. 1 stays below 1 % of Ps (0.15 %) and every Table 1 row
        of every seed stays within 0.5 % of the finest step's (0.23 %; 2 ms: 1.1 % of Ps and 1.0 %).
        Euler (or implicitfast) is required: the hydraulic plugin writes act_dot so that MuJoCo's
-       explicit activation update lands exactly on its leapfrog pressure step. -->
-  <option timestep="0.001" integrator="Euler" gravity="0 0 -9.81"/>
+       explicit activation update lands exactly on its leapfrog pressure step.
+       Contacts are off: every geom is visual (class "visual", contype 0), so MuJoCo's collision
+       pass finds nothing and only costs time (7 % of a run; results are bit-identical).  Remove
+       the flag if you add a geom that should touch something. -->
+  <option timestep="0.001" integrator="Euler" gravity="0 0 -9.81">
+    <flag contact="disable"/>
+  </option>
 
   <default>
     <default class="visual">

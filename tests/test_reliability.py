@@ -407,3 +407,21 @@ def test_bad_model_leaves_no_directory_for_sweep_and_table1(tmp_path, capsys, co
     code = main(argv)
     err = capsys.readouterr().err
     assert code == 2 and _one_line(err) and not out.exists(), err
+
+
+def test_colliding_geom_with_contacts_disabled_is_a_warning(tmp_path, capsys):
+    """The default model disables contacts (all its geoms are visual); a user who makes two geoms
+    collidable and keeps the flag gets a warning in result.json, not a silent pass-through."""
+    from exo_mj.model import load_model
+    from exo_mj.runner import contacts_switched_off_for_colliding_geoms
+
+    assert not contacts_switched_off_for_colliding_geoms(load_model().model)
+    collide = 'class="visual" contype="1" conaffinity="1"'
+    model = _edited_model(tmp_path, r'<geom name="floor" class="visual"', f'<geom name="floor" {collide}')
+    model.write_text(
+        model.read_text().replace('<geom name="shank_link" class="visual"', f'<geom name="shank_link" {collide}')
+    )
+    code = main(["run", "--experiment", "set3", "--duration", "0.2", "--model", str(model), "--no-rrd",
+                 "--out", str(tmp_path / "o")])  # fmt: skip
+    doc = json.loads((tmp_path / "o" / "result.json").read_text())
+    assert code == 0 and any("contacts are disabled" in w for w in doc["warnings"])
