@@ -150,6 +150,49 @@ def _f64_at(typingctx, addr):
     return sig, codegen
 
 
+# -- MuJoCo's mj_step, callable from compiled code ---------------------------------------------
+def _mujoco_function_address(name: str) -> int:
+    """Address of the C function ``name`` of the libmujoco that the bindings loaded (0 if absent)."""
+    import ctypes
+    from pathlib import Path
+
+    libs = sorted(Path(mujoco.__file__).parent.glob("libmujoco.so*")) + sorted(
+        Path(mujoco.__file__).parent.glob("libmujoco*.dylib")
+    )
+    for lib in libs:
+        try:
+            return int(ctypes.cast(getattr(ctypes.CDLL(str(lib)), name), ctypes.c_void_p).value or 0)
+        except (OSError, AttributeError):
+            continue
+    return 0
+
+
+_SYM_MJ_STEP = "exo_mj_fastpath_mj_step"
+#: Whether compiled code can call MuJoCo's mj_step (exo_mj.tick's chunked loop needs it).
+MJ_STEP_AVAILABLE = bool(_mj_step_addr := _mujoco_function_address("mj_step"))
+if MJ_STEP_AVAILABLE:
+    llvm.add_symbol(_SYM_MJ_STEP, _mj_step_addr)
+
+
+@intrinsic
+def mj_step_at(typingctx, model_address, data_address):
+    """``mj_step(m, d)`` of the mjModel and mjData at these int64 addresses (``._address``):
+    the C function the bindings' ``mujoco.mj_step`` calls, by a named external symbol so that
+    the machine code holds no address and can be cached."""
+    sig = types.void(types.int64, types.int64)
+
+    def codegen(context, builder, signature, args):
+        i8p = ir.IntType(8).as_pointer()
+        fnty = ir.FunctionType(ir.VoidType(), [i8p, i8p])
+        fn = builder.module.globals.get(_SYM_MJ_STEP)
+        if fn is None:
+            fn = ir.Function(builder.module, fnty, name=_SYM_MJ_STEP)
+        builder.call(fn, [builder.inttoptr(args[0], i8p), builder.inttoptr(args[1], i8p)])
+        return context.get_dummy_value()
+
+    return sig, codegen
+
+
 # -- the callbacks -----------------------------------------------------------------------------
 #: mjtNum (*)(const mjModel* m, const mjData* d, int id): mjcb_act_dyn and mjcb_act_bias.
 CALLBACK_SIGNATURE = types.float64(types.voidptr, types.voidptr, types.int32)

@@ -416,13 +416,18 @@ def knee_step_inertia(model: mujoco.MjModel, data: mujoco.MjData, dof: int) -> f
     subtree is rigid; B is its joint damping, which the Euler and implicitfast integrators
     take implicitly unless ``eulerdamp`` is disabled.  The kick of the hydraulic step needs
     the knee's row of M to be diagonal (no other dof in its subtree); a model where it is not
-    is refused.  Runs MuJoCo's position stage on ``data`` (it builds M from ``qpos``, which it
-    does not change, and calls no actuator callback); a scratch MjData would cost a millisecond
-    per plugin.
+    is refused.  M is built at ``qpos0``, so that its value (constant, but rounded differently
+    at other angles) does not depend on the state ``data`` happens to be in: MuJoCo's position
+    stage runs on ``data`` at qpos0 and again at its own qpos, which it gets back (it calls no
+    actuator callback; a scratch MjData would cost a millisecond per plugin).
     """
+    saved = data.qpos.copy()
+    data.qpos[:] = model.qpos0
     mujoco.mj_fwdPosition(model, data)
     full = np.zeros((model.nv, model.nv))
     mujoco.mj_fullM(model, data, full)
+    data.qpos[:] = saved
+    mujoco.mj_fwdPosition(model, data)
     row = np.delete(full[dof], dof)
     if np.any(np.abs(row) > 1e-12 * full[dof, dof]):
         raise ValueError(

@@ -170,7 +170,28 @@ def _tick(mode, g, qpos, qvel, act, ctrl, I, W, seq, rows):  # noqa: E741
     return OK
 
 
+#: Samples per compiled chunk of :func:`_ticks` at most: a Ctrl-C waits for one chunk (a few ms).
+CHUNK_SAMPLES = 256
+
+#: MuJoCo's mj_step for compiled code (exo_mj.fastpath.mj_step_at), bound by compiled_ticks().
+mj_step_at: Any = None
+
+
+def _ticks(g0, g1, mode, nstep, m_addr, d_addr, qpos, qvel, act, ctrl, I, W, seq, rows):  # noqa: E741
+    """Samples g0 … g1 − 1, each a :func:`_tick` with ``mode`` followed by its ``nstep`` physics
+    steps (MuJoCo's own mj_step, as ``mujoco.mj_step(m, d, nstep=nstep)`` calls it); returns
+    (result, sample) of the first sample whose call failed, or (OK, g1)."""
+    for g in range(g0, g1):
+        code = _tick(mode, g, qpos, qvel, act, ctrl, I, W, seq, rows)
+        if code != OK:
+            return code, g
+        for _ in range(nstep):
+            mj_step_at(m_addr, d_addr)
+    return OK, g1
+
+
 _compiled: Any = None
+_compiled_ticks: Any = None
 
 
 def compiled_tick() -> Callable:
@@ -191,6 +212,37 @@ def compiled_tick() -> Callable:
         jit.compile_signature(compiled, (i64, i64, vec, vec, vec, vec, ivec, vec, mat, mat))
         _compiled = compiled
     return _compiled
+
+
+def compiled_ticks() -> Callable | None:
+    """The compiled :func:`_ticks` (once per process), or None if compiled code cannot call
+    MuJoCo's mj_step here (then :func:`run` calls ``mujoco.mj_step`` per sample)."""
+    global _compiled_ticks, mj_step_at
+    if _compiled_ticks is None:
+        import numba
+
+        from . import fastpath
+
+        if not fastpath.MJ_STEP_AVAILABLE:
+            _compiled_ticks = False
+            return None
+        compiled_tick()  # registers _tick and what it calls
+        mj_step_at = fastpath.mj_step_at
+        jit.register_jitable((_ticks,))
+        digest = jit.code_digest((_ticks, _tick)) ^ fastpath.SOURCE_DIGEST
+        body = _ticks
+
+        def ticks(g0, g1, mode, nstep, m_addr, d_addr, qpos, qvel, act, ctrl, I, W, seq, rows):  # noqa: E741
+            if digest < 0:  # never true; ties the cache to the code of the loop
+                W[0] = 0.0
+            return body(g0, g1, mode, nstep, m_addr, d_addr, qpos, qvel, act, ctrl, I, W, seq, rows)
+
+        compiled = jit.compile_cached(lambda cache: numba.njit(cache=cache), ticks)
+        vec, mat, ivec = numba.types.float64[::1], numba.types.float64[:, ::1], numba.types.int64[::1]
+        i64 = numba.types.int64
+        jit.compile_signature(compiled, (i64, i64, i64, i64, i64, i64, vec, vec, vec, vec, ivec, vec, mat, mat))
+        _compiled_ticks = compiled
+    return _compiled_ticks or None
 
 
 def _make(source_digest: int, numba):
@@ -347,6 +399,9 @@ def run(
     poses = plant.poses_into if record_poses else None
     status, message, k, settled = "completed", "ok", 0, 0
     every = max(1, n_ticks // 100)
+    ticks = compiled_ticks() if poses is None else None
+    if ticks is not None:
+        return _run_chunked(r, ticks, n_ticks, n_settle, progress, every)
     try:
         for settled in range(n_settle):  # unrecorded, the human still at q_h(0)
             code = first(settled) if settled == 0 else tick(check_all, settled, *args)
@@ -379,3 +434,85 @@ def run(
         t_now = k * plant.sample_time_s if settled == n_settle else (settled - n_settle) * plant.sample_time_s
         status, message = "interrupted", f"interrupted by the user at t = {t_now:.3f} s"
     return status, message, settled, r.finish()
+
+
+def _run_chunked(
+    r: TickRun, ticks: Callable, n_ticks: int, n_settle: int, progress: Callable[[float], None] | None, every: int
+) -> tuple[str, str, int, int]:
+    """:func:`run` without poses, the samples between two progress calls (at most
+    :data:`CHUNK_SAMPLES`) and their physics steps in one compiled call each: the same calls of
+    :func:`_tick` in the same order, the same mj_step calls, so the same bits, statuses,
+    messages and progress calls.  The first sample of each stage keeps its own call, as in
+    :func:`run`.  A Ctrl-C is acted on when the chunk it arrives in ends."""
+    plant, tick, args, first = r.plant, r.tick, r.args, r.first
+    model, data, nstep = plant._model, plant.data, plant.substeps
+    m_addr, d_addr = int(model._address), int(data._address)
+    check_all = CHECK | MEASURE | CONTROL
+    status, message, k, settled = "completed", "ok", 0, 0
+
+    def chunk(g0: int, g1: int) -> None:
+        code, g = ticks(g0, g1, check_all, nstep, m_addr, d_addr, *args)
+        if code:
+            raise _Failed(code, g - 1 if code == DIVERGED else g)
+
+    try:
+        try:
+            if n_settle:  # unrecorded, the human still at q_h(0)
+                code = first(0)
+                if code:
+                    raise _Failed(code, 0)
+                mujoco.mj_step(model, data, nstep=nstep)
+                g = 1
+                while g < n_settle:
+                    settled = g
+                    g1 = min(n_settle, g + CHUNK_SAMPLES)
+                    chunk(g, g1)
+                    g = g1
+                settled = n_settle - 1
+                if tick(CHECK, n_settle, *args):
+                    raise _Failed(DIVERGED, n_settle - 1)
+            settled = n_settle
+            if n_ticks:
+                g = n_settle
+                code = first(g) if g == 0 else tick(MEASURE | CONTROL, g, *args)
+                if code:
+                    raise _Failed(code, g)
+                mujoco.mj_step(model, data, nstep=nstep)
+                if progress is not None:
+                    if tick(CHECK, g + 1, *args):
+                        raise _Failed(DIVERGED, g)
+                    progress(0.0)
+            k = 1
+            while k < n_ticks:
+                # up to and including the next sample with a progress call (k % every == 0)
+                stop = n_ticks if progress is None else min(n_ticks, -(-k // every) * every + 1)
+                stop = min(stop, k + CHUNK_SAMPLES)
+                chunk(n_settle + k, n_settle + stop)
+                k = stop
+                last = k - 1
+                if progress is not None and last % every == 0:
+                    if tick(CHECK, n_settle + last + 1, *args):
+                        raise _Failed(DIVERGED, n_settle + last)
+                    k = last  # the readable loop's k while its progress call runs
+                    progress(last / n_ticks)
+                    k = last + 1
+            if tick(CHECK, n_settle + n_ticks, *args):
+                raise _Failed(DIVERGED, n_settle + n_ticks - 1)
+        except _Failed as failed:
+            if failed.sample < n_settle:
+                settled = failed.sample
+            raise r.error(failed.code, failed.sample) from None
+    except SimulationDiverged as exc:
+        status, message = "failed", str(exc) + ("" if settled == n_settle else " (during the settling pre-roll)")
+    except KeyboardInterrupt:
+        t_now = k * plant.sample_time_s if settled == n_settle else (settled - n_settle) * plant.sample_time_s
+        status, message = "interrupted", f"interrupted by the user at t = {t_now:.3f} s"
+    return status, message, settled, r.finish()
+
+
+class _Failed(Exception):
+    """A compiled call's failure code and the sample it counts for (inside _run_chunked)."""
+
+    def __init__(self, code: int, sample: int) -> None:
+        super().__init__(code, sample)
+        self.code, self.sample = code, sample

@@ -176,3 +176,19 @@ def test_timestep_edited_while_bound_is_refused(models, fast):
             mujoco.mj_step(km.model, d, nstep=4)
     km.model.opt.timestep = dt
     assert hy.HydraulicPlugin.bound_count() == 0  # the plugin is unbound all the same
+
+
+def test_step_inertia_does_not_depend_on_the_state_of_the_data():
+    """The knee's M (+ dt·B) that the kick divides by is constant in exact arithmetic but rounds
+    differently at other angles: it is built at qpos0, so a plugin made on a data at any state
+    gives the same bits (a sweep worker's reused MjData must not change a run's result), and
+    the data's own state and kinematics are left as they were."""
+    km = load_model()
+    values = set()
+    for q in (0.0, 0.3, 1.1, -0.4):
+        d = mujoco.MjData(km.model)
+        initial_state(km, d, q, q + 0.05)
+        before = (d.qpos.copy(), d.xpos.copy())
+        values.add(make_plugin(km.model, d, km.hyd, km.plugin_ids, fast=False).step_inertia_kgm2)
+        assert np.array_equal(d.qpos, before[0]) and np.array_equal(d.xpos, before[1])
+    assert len(values) == 1

@@ -149,8 +149,10 @@ def test_non_finite_command_ends_both_loops_alike(t_nan_s):
     _assert_same(a, b)
 
 
-def test_interrupt_ends_both_loops_alike():
-    """Ctrl-C (a KeyboardInterrupt from the progress callback at 30 %) keeps the rows so far."""
+@pytest.mark.parametrize("record_poses", [True, False])
+def test_interrupt_ends_both_loops_alike(record_poses):
+    """Ctrl-C (a KeyboardInterrupt from the progress callback at 30 %) keeps the rows so far;
+    without poses the compiled loop runs in chunks between progress calls (tick._run_chunked)."""
 
     def make_progress():
         def progress(fraction):
@@ -162,7 +164,15 @@ def test_interrupt_ends_both_loops_alike():
     out = []
     for native_tick in (False, True):
         km, controller, human = _experiment("set2", "fdrc", "c1")
-        res = simulate(km, controller, human, duration_s=1.0, progress=make_progress(), native_tick=native_tick)
+        res = simulate(
+            km,
+            controller,
+            human,
+            duration_s=1.0,
+            progress=make_progress(),
+            native_tick=native_tick,
+            record_poses=record_poses,
+        )
         out.append((res, controller, []))
     assert out[0][0].status == "interrupted" and 0 < out[0][0].trajectory.n < 100
     _assert_same(*out)
@@ -194,3 +204,22 @@ def test_unsupported_loops_run_the_readable_loop():
         assert not tick.supported(plant, ctrl)
     with Plant(km) as plant:
         assert tick.supported(plant, ctrl) and not tick.supported(plant, generic)
+
+
+@pytest.mark.parametrize("duration_s", [0.05, 3.0, 300.0])
+def test_chunked_loop_makes_the_readable_loops_progress_calls(duration_s):
+    """Without poses, the samples between two progress calls run as one compiled call (at most
+    tick.CHUNK_SAMPLES): the progress calls, their order and the trajectory equal the readable
+    loop's for fewer samples than progress points (0.05 s), a chunk per progress point (3 s) and
+    progress points farther apart than a chunk (300 s)."""
+    out = []
+    for native_tick in (False, True):
+        km, controller, human = build_experiment(configure("set3", high="farc", low="c3", duration_s=duration_s))
+        calls: list[float] = []
+        res = simulate(
+            km, controller, human, duration_s=duration_s, progress=calls.append, native_tick=native_tick,
+            record_poses=False,
+        )  # fmt: skip
+        out.append((res, controller, calls))
+    assert out[0][0].status == "completed" and out[0][2][0] == 0.0
+    _assert_same(*out)
