@@ -3,8 +3,10 @@
 Per sample the loop of :func:`exo_mj.sim.simulate` places the human, samples the sensors,
 updates the controller, saturates and delays the command, records a row and steps the
 physics.  Here everything but the physics step runs in one numba call per sample
-(:func:`_tick`); the physics stays MuJoCo's, one ``mujoco.mj_step(m, d, nstep=ts/dt)`` per
-sample, with the native hydraulic plugin.  The arithmetic is the readable path's, operation by
+(:func:`_tick`); the physics stays MuJoCo's, ``mj_step`` ts/dt times per sample, with the
+native hydraulic plugin.  Without poses the samples between two progress calls (at most
+:data:`CHUNK_SAMPLES`) run as one compiled call, :func:`_ticks`, which calls MuJoCo's C
+``mj_step`` itself (:func:`exo_mj.fastpath.mj_step_at`): no Python between samples.  The arithmetic is the readable path's, operation by
 operation, so the trajectories are bit-identical (tests/test_tick.py):
 
 * sensors: the encoder count is round-half-even, ``rint(q/res)·res``, as Python's ``round``;
