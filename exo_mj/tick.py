@@ -179,14 +179,51 @@ CHUNK_SAMPLES = 256
 mj_step_at: Any = None
 
 
-def _ticks(g0, g1, mode, nstep, m_addr, d_addr, qpos, qvel, act, ctrl, I, W, seq, rows):  # noqa: E741
-    """Samples g0 … g1 − 1, each a :func:`_tick` with ``mode`` followed by its ``nstep`` physics
-    steps (MuJoCo's own mj_step, as ``mujoco.mj_step(m, d, nstep=nstep)`` calls it); returns
-    (result, sample) of the first sample whose call failed, or (OK, g1)."""
+def _ticks(
+    g0,
+    g1,
+    mode,
+    nstep,
+    m_addr,
+    d_addr,
+    qpos,
+    qvel,
+    act,
+    ctrl,
+    I,
+    W,
+    seq,
+    rows,
+    P,
+    xpos,
+    xquat,
+    sxpos,
+    bpos,
+    bquat,
+    spos,
+):  # noqa: E741, E501
+    """Samples g0 … g1 − 1, each a :func:`_tick` with ``mode``, then (if P[0]) the poses of the
+    bodies P[2 : 2 + P[1]] and the sites after them into row g − P[-1] of ``bpos``, ``bquat``,
+    ``spos`` (Plant.poses_into), then its ``nstep`` physics steps (MuJoCo's own mj_step, as
+    ``mujoco.mj_step(m, d, nstep=nstep)`` calls it); returns (result, sample) of the first
+    sample whose call failed, or (OK, g1)."""
+    nb = P[1]
     for g in range(g0, g1):
         code = _tick(mode, g, qpos, qvel, act, ctrl, I, W, seq, rows)
         if code != OK:
             return code, g
+        if P[0]:
+            k = g - P[P.size - 1]
+            for j in range(nb):
+                b = P[2 + j]
+                for c in range(3):
+                    bpos[k, j, c] = xpos[b, c]
+                for c in range(4):
+                    bquat[k, j, c] = xquat[b, c]
+            for j in range(P.size - 3 - nb):
+                site = P[2 + nb + j]
+                for c in range(3):
+                    spos[k, j, c] = sxpos[site, c]
         for _ in range(nstep):
             mj_step_at(m_addr, d_addr)
     return OK, g1
@@ -234,15 +271,40 @@ def compiled_ticks() -> Callable | None:
         digest = jit.code_digest((_ticks, _tick)) ^ fastpath.SOURCE_DIGEST
         body = _ticks
 
-        def ticks(g0, g1, mode, nstep, m_addr, d_addr, qpos, qvel, act, ctrl, I, W, seq, rows):  # noqa: E741
+        def ticks(g0, g1, mode, nstep, ma, da, qpos, qvel, act, ctrl, I, W, seq, rows, P, xp, xq, sx, bp, bq, sp):  # noqa: E741
             if digest < 0:  # never true; ties the cache to the code of the loop
                 W[0] = 0.0
-            return body(g0, g1, mode, nstep, m_addr, d_addr, qpos, qvel, act, ctrl, I, W, seq, rows)
+            return body(g0, g1, mode, nstep, ma, da, qpos, qvel, act, ctrl, I, W, seq, rows, P, xp, xq, sx, bp, bq, sp)
 
         compiled = jit.compile_cached(lambda cache: numba.njit(cache=cache), ticks)
         vec, mat, ivec = numba.types.float64[::1], numba.types.float64[:, ::1], numba.types.int64[::1]
-        i64 = numba.types.int64
-        jit.compile_signature(compiled, (i64, i64, i64, i64, i64, i64, vec, vec, vec, vec, ivec, vec, mat, mat))
+        cube, i64 = numba.types.float64[:, :, ::1], numba.types.int64
+        jit.compile_signature(
+            compiled,
+            (
+                i64,
+                i64,
+                i64,
+                i64,
+                i64,
+                i64,
+                vec,
+                vec,
+                vec,
+                vec,
+                ivec,
+                vec,
+                mat,
+                mat,
+                ivec,
+                mat,
+                mat,
+                mat,
+                cube,
+                cube,
+                cube,
+            ),
+        )
         _compiled_ticks = compiled
     return _compiled_ticks or None
 
@@ -401,9 +463,9 @@ def run(
     poses = plant.poses_into if record_poses else None
     status, message, k, settled = "completed", "ok", 0, 0
     every = max(1, n_ticks // 100)
-    ticks = compiled_ticks() if poses is None else None
+    ticks = compiled_ticks()
     if ticks is not None:
-        return _run_chunked(r, ticks, n_ticks, n_settle, progress, every)
+        return _run_chunked(r, ticks, n_ticks, n_settle, progress, every, record_poses)
     try:
         for settled in range(n_settle):  # unrecorded, the human still at q_h(0)
             code = first(settled) if settled == 0 else tick(check_all, settled, *args)
@@ -439,21 +501,37 @@ def run(
 
 
 def _run_chunked(
-    r: TickRun, ticks: Callable, n_ticks: int, n_settle: int, progress: Callable[[float], None] | None, every: int
+    r: TickRun,
+    ticks: Callable,
+    n_ticks: int,
+    n_settle: int,
+    progress: Callable[[float], None] | None,
+    every: int,
+    record_poses: bool,
 ) -> tuple[str, str, int, int]:
-    """:func:`run` without poses, the samples between two progress calls (at most
-    :data:`CHUNK_SAMPLES`) and their physics steps in one compiled call each: the same calls of
-    :func:`_tick` in the same order, the same mj_step calls, so the same bits, statuses,
-    messages and progress calls.  The first sample of each stage keeps its own call, as in
-    :func:`run`.  A Ctrl-C is acted on when the chunk it arrives in ends."""
-    plant, tick, args, first = r.plant, r.tick, r.args, r.first
+    """:func:`run` with the samples between two progress calls (at most :data:`CHUNK_SAMPLES`),
+    their poses and their physics steps in one compiled call each: the same calls of
+    :func:`_tick` in the same order, the same copies and mj_step calls, so the same bits,
+    statuses, messages and progress calls.  The first sample of each stage keeps its own call,
+    as in :func:`run`.  A Ctrl-C is acted on when the chunk it arrives in ends."""
+    plant, tick, args, first, buf = r.plant, r.tick, r.args, r.first, r.buf
     model, data, nstep = plant._model, plant.data, plant.substeps
     m_addr, d_addr = int(model._address), int(data._address)
     check_all = CHECK | MEASURE | CONTROL
     status, message, k, settled = "completed", "ok", 0, 0
+    bids = np.asarray(plant.km.body_ids, dtype=np.int64).ravel()
+    sids = np.asarray(plant.km.site_ids, dtype=np.int64).ravel()
+    dest = buf.pose_arrays()
+    empty = np.zeros((0, 0, 0))
 
-    def chunk(g0: int, g1: int) -> None:
-        code, g = ticks(g0, g1, check_all, nstep, m_addr, d_addr, *args)
+    def pose_args(on: bool) -> tuple:
+        flags = np.array([int(on), bids.size, *bids, *sids, n_settle], dtype=np.int64)
+        return (flags, data.xpos, data.xquat, data.site_xpos, *(dest if on else (empty,) * 3))
+
+    no_poses, with_poses = pose_args(False), pose_args(record_poses)
+
+    def chunk(g0: int, g1: int, poses: tuple) -> None:
+        code, g = ticks(g0, g1, check_all, nstep, m_addr, d_addr, *args, *poses)
         if code:
             raise _Failed(code, g - 1 if code == DIVERGED else g)
 
@@ -468,7 +546,7 @@ def _run_chunked(
                 while g < n_settle:
                     settled = g
                     g1 = min(n_settle, g + CHUNK_SAMPLES)
-                    chunk(g, g1)
+                    chunk(g, g1, no_poses)
                     g = g1
                 settled = n_settle - 1
                 if tick(CHECK, n_settle, *args):
@@ -479,6 +557,8 @@ def _run_chunked(
                 code = first(g) if g == 0 else tick(MEASURE | CONTROL, g, *args)
                 if code:
                     raise _Failed(code, g)
+                if record_poses:
+                    plant.poses_into(*buf.pose_slots(0))
                 mujoco.mj_step(model, data, nstep=nstep)
                 if progress is not None:
                     if tick(CHECK, g + 1, *args):
@@ -489,7 +569,7 @@ def _run_chunked(
                 # up to and including the next sample with a progress call (k % every == 0)
                 stop = n_ticks if progress is None else min(n_ticks, -(-k // every) * every + 1)
                 stop = min(stop, k + CHUNK_SAMPLES)
-                chunk(n_settle + k, n_settle + stop)
+                chunk(n_settle + k, n_settle + stop, with_poses)
                 k = stop
                 last = k - 1
                 if progress is not None and last % every == 0:

@@ -167,6 +167,10 @@ class TrajectoryBuffer:
         """Views of the pose slots of row ``i`` (for a loop that adds its rows in one :meth:`extend`)."""
         return self._bpos[i], self._bquat[i], self._spos[i]
 
+    def pose_arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The whole pose buffers (rows × bodies × 3, × 4, rows × sites × 3), for compiled code."""
+        return self._bpos, self._bquat, self._spos
+
     def poses(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Views of the pose slots of the row that the next :meth:`append` or :meth:`record` adds."""
         return self._bpos[self.n], self._bquat[self.n], self._spos[self.n]

@@ -223,3 +223,12 @@ def test_chunked_loop_makes_the_readable_loops_progress_calls(duration_s):
         out.append((res, controller, calls))
     assert out[0][0].status == "completed" and out[0][2][0] == 0.0
     _assert_same(*out)
+
+
+@pytest.mark.parametrize("record_poses", [True, False])
+def test_per_sample_fallback_is_bit_identical(monkeypatch, record_poses):
+    """Where compiled code cannot call MuJoCo's mj_step (fastpath.MJ_STEP_AVAILABLE false), the
+    loop calls the compiled tick and ``mujoco.mj_step`` once per sample: the same bits."""
+    monkeypatch.setattr(tick, "compiled_ticks", lambda: None)
+    a, b = _both(lambda: _experiment("set4", "farc", "c2"), duration_s=DURATION_S, seed=2, record_poses=record_poses)
+    _assert_same(a, b)
