@@ -587,6 +587,9 @@ def _run_chunked(
     except SimulationDiverged as exc:
         status, message = "failed", str(exc) + ("" if settled == n_settle else " (during the settling pre-roll)")
     except KeyboardInterrupt:
+        # A stop that arrives inside a chunk is raised when the chunk returns: the time is that
+        # of the last row the chunk recorded (k is the readable loop's between chunks).
+        k = max(k, int(r.I[I_ROWS]) - 1)
         t_now = k * plant.sample_time_s if settled == n_settle else (settled - n_settle) * plant.sample_time_s
         status, message = "interrupted", f"interrupted by the user at t = {t_now:.3f} s"
     return status, message, settled, r.finish()
