@@ -477,12 +477,15 @@ def test_hydraulic_step_is_second_order():
 @pytest.mark.parametrize(
     "fast", [False, pytest.param(True, marks=pytest.mark.skipif(not numba_available(), reason="numba"))]
 )
-def test_kick_predicts_mujocos_velocity_update(fast):
+@pytest.mark.parametrize("integrator", ["mjINT_EULER", "mjINT_IMPLICITFAST"])
+def test_kick_predicts_mujocos_velocity_update(fast, integrator):
     """The pressures drift with the knee velocity the plugin predicts for the end of the step;
-    it must be the velocity MuJoCo's Euler update then produces (to 1e-12 rad/s), with the
-    human spring, gravity, joint damping, the Coulomb term and an applied torque acting."""
+    it must be the velocity MuJoCo's Euler (or implicitfast) update then produces (to 1e-12
+    rad/s), with the human spring, gravity, joint damping, the Coulomb term and an applied
+    torque acting."""
     km = load_model()
     m, d = km.model, mujoco.MjData(km.model)
+    m.opt.integrator = getattr(mujoco.mjtIntegrator, integrator)
     initial_state(km, d, 0.4, 0.5)
     d.qvel[km.knee_dof] = 0.3
     d.ctrl[km.plugin_ids.cylinder] = -0.2
