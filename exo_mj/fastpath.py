@@ -94,7 +94,8 @@ N_CTX_INT = 11
 F_DT = hy.N_PARAMS  #: physics time step [s]
 F_TAU = hy.N_PARAMS + 1  #: the step's τ_cyl [N·m], written by act_dyn, returned by act_bias
 F_INERTIA = hy.N_PARAMS + 2  #: M + dt·B of the knee [kg·m²] (HydraulicPlugin.step_inertia_kgm2)
-N_CTX_FLOAT = hy.N_PARAMS + 3
+F_FRICTION = hy.N_PARAMS + 3  #: the step's Coulomb term [N·m], written by act_dyn, returned by act_bias
+N_CTX_FLOAT = hy.N_PARAMS + 4
 
 _CTX_INT = np.zeros(N_HEADER + N_SLOTS * N_CTX_INT, dtype=np.int64)
 _CTX_FLOAT = np.zeros(N_SLOTS * N_CTX_FLOAT, dtype=np.float64)
@@ -238,12 +239,9 @@ def _make_callbacks(source_digest: int) -> Callbacks:
         act = carray(_f64_at(ci[si + C_ACT]), (3,))
         act_dot = carray(_f64_at(ci[si + C_ACT_DOT]), (3,))
         qdot = _f64_at(ci[si + C_QVEL])[0]
-        other = (
-            _f64_at(ci[si + C_PASSIVE])[0]
-            - _f64_at(ci[si + C_BIAS])[0]
-            + _f64_at(ci[si + C_APPLIED])[0]
-            + hy.friction_torque_kernel(qdot, cf)
-        )
+        friction = hy.friction_torque_kernel(qdot, cf)
+        cf[F_FRICTION] = friction
+        other = _f64_at(ci[si + C_PASSIVE])[0] - _f64_at(ci[si + C_BIAS])[0] + _f64_at(ci[si + C_APPLIED])[0] + friction
         r1, r2, rv, tau = hy.actuator_update_kernel(
             _f64_at(ci[si + C_QPOS])[0],
             qdot,
@@ -263,7 +261,7 @@ def _make_callbacks(source_digest: int) -> Callbacks:
         return 0.0
 
     def act_bias(m, d, act_id):
-        """HydraulicPlugin._act_bias: the step's τ_cyl for the cylinder, Coulomb friction for its actuator."""
+        """HydraulicPlugin._act_bias: the step's τ_cyl for the cylinder, its Coulomb term for the friction actuator."""
         ci = carray(_ctx_int(), (N_HEADER + N_SLOTS * N_CTX_INT,))
         s = _find_slot(ci, _address(d))
         if s < 0 or ci[H_DIGEST] != source_digest:
@@ -274,7 +272,7 @@ def _make_callbacks(source_digest: int) -> Callbacks:
         if act_id == ci[si + C_CYLINDER]:
             return cf[F_TAU]
         if act_id == ci[si + C_FRICTION]:
-            return hy.friction_torque_kernel(_f64_at(ci[si + C_QVEL])[0], cf)
+            return cf[F_FRICTION]
         return 0.0
 
     def build(cache):
@@ -339,6 +337,7 @@ class FastHydraulicPlugin(HydraulicPlugin):
         cf[: hy.N_PARAMS] = self._prm
         cf[F_DT] = self.dt_s
         cf[F_TAU] = 0.0
+        cf[F_FRICTION] = 0.0
         _CTX_INT[si + C_ACT] = _element_address(d.act, ids.act_adr, 3)
         _CTX_INT[si + C_ACT_DOT] = _element_address(d.act_dot, ids.act_adr, 3)
         _CTX_INT[si + C_QPOS] = _element_address(d.qpos, ids.qpos_adr)
