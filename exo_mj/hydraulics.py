@@ -531,6 +531,7 @@ class HydraulicPlugin:
         self._qfrc_bias = data.qfrc_bias
         self._qfrc_applied = data.qfrc_applied
         self._tau_nm = 0.0
+        self._friction_nm = 0.0
         self._foreign_at_enter: int | None = None  # the process-wide count when bound
         self._foreign = 0  # foreign calls while this plugin was bound (frozen on exit)
 
@@ -548,12 +549,11 @@ class HydraulicPlugin:
         p1, p2, xv = self._act[a : a + 3].tolist()
         dof = ids.dof_adr
         qdot = self._qvel.item(dof)
+        # The Coulomb term of this step, for the kick here and the friction actuator's bias.
+        self._friction_nm = friction_torque_kernel(qdot, self._prm)
         # MuJoCo has run its position and velocity stages: the knee's other torques are known.
         other = (
-            self._qfrc_passive.item(dof)
-            - self._qfrc_bias.item(dof)
-            + self._qfrc_applied.item(dof)
-            + friction_torque_kernel(qdot, self._prm)
+            self._qfrc_passive.item(dof) - self._qfrc_bias.item(dof) + self._qfrc_applied.item(dof) + self._friction_nm
         )
         r1, r2, rv, tau = actuator_update_kernel(
             self._qpos.item(ids.qpos_adr),
@@ -569,7 +569,8 @@ class HydraulicPlugin:
         )
         self._act_dot[a : a + 3] = (r1, r2, rv)
         # MuJoCo evaluates activation dynamics before actuator forces in every mj_forward;
-        # _act_bias below returns the step's torque, τ_cyl of the pressures at its start.
+        # _act_bias below returns the step's torque, τ_cyl of the pressures at its start, and
+        # the Coulomb term computed above.
         self._tau_nm = tau
         return 0.0  # ignored by MuJoCo for actdim > 1
 
@@ -580,7 +581,7 @@ class HydraulicPlugin:
         if act_id == self.ids.cylinder:
             return self._tau_nm
         if act_id == self.ids.friction:
-            return friction_torque_kernel(self._qvel.item(self.ids.dof_adr), self._prm)
+            return self._friction_nm
         return 0.0
 
     # -- installation (overridden by the native plugin) ---------------------
@@ -658,22 +659,22 @@ class HydraulicPlugin:
             )
 
 
-def _dispatch_act_dyn(m, d, act_id: int) -> float:
-    """mjcb_act_dyn with several Python plugins bound: the one bound to ``d``."""
-    plugin = HydraulicPlugin._bound.get(id(d))
-    if plugin is None:
-        HydraulicPlugin._foreign_total += 1
-        return 0.0
-    return plugin._act_dyn(m, d, act_id)
+def _dispatch(method: str) -> Callable[[object, object, int], float]:
+    """A MuJoCo callback, for several Python plugins bound, that calls ``method`` of the plugin
+    bound to ``d`` (and counts a call for an MjData no plugin is bound to)."""
+
+    def callback(m, d, act_id: int) -> float:
+        plugin = HydraulicPlugin._bound.get(id(d))
+        if plugin is None:
+            HydraulicPlugin._foreign_total += 1
+            return 0.0
+        return getattr(plugin, method)(m, d, act_id)
+
+    return callback
 
 
-def _dispatch_act_bias(m, d, act_id: int) -> float:
-    """mjcb_act_bias with several Python plugins bound: the one bound to ``d``."""
-    plugin = HydraulicPlugin._bound.get(id(d))
-    if plugin is None:
-        HydraulicPlugin._foreign_total += 1
-        return 0.0
-    return plugin._act_bias(m, d, act_id)
+_dispatch_act_dyn = _dispatch("_act_dyn")  #: mjcb_act_dyn with several Python plugins bound
+_dispatch_act_bias = _dispatch("_act_bias")  #: mjcb_act_bias with several Python plugins bound
 
 
 def _install_python_callbacks() -> None:
