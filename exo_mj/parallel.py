@@ -224,12 +224,18 @@ def _init_worker(stop: Any, parent_pid: int | None = None) -> None:
         signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
 
 
+def _ignore(signum: int, frame: Any) -> None:
+    """SIGINT/SIGTERM after a job's first, or after the job: nothing.  A Python handler, not
+    SIG_IGN: a signal that arrived just before the switch is then run through this instead of
+    CPython printing "Signal 15 ignored due to race condition" for it."""
+
+
 def _interrupt_once(signum: int, frame: Any) -> None:
     """A job's SIGINT/SIGTERM handler: one KeyboardInterrupt, later ones ignored (a terminal's
     Ctrl-C, a scheduler's SIGTERM to the whole process group and the parent's forwarded SIGINT
     may all arrive while the job writes its partial result)."""
     for s in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(s, signal.SIG_IGN)
+        signal.signal(s, _ignore)
     raise KeyboardInterrupt
 
 
@@ -243,7 +249,7 @@ def _call(fn: Callable, args: tuple) -> Any:
         return fn(*args)
     finally:
         for s in (signal.SIGINT, signal.SIGTERM):
-            signal.signal(s, signal.SIG_IGN)
+            signal.signal(s, _ignore)
 
 
 class LocalExecutor:
